@@ -1,0 +1,401 @@
+"""Open kinematic chains described as data, and their flexible forward kinematics.
+
+A chain is a sequence of joints (revolute or prismatic, with Denavit-Hartenberg parameters)
+each carrying one link. A link is rigid (a lumped body) or flexible: a beam with any of
+bending in two planes, torsion and axial deformation, modelled by assumed modes normalised
+to 1 at the free end. A link on a prismatic joint slides along its joint's z axis; its part
+protruding from the previous link (length r, the joint variable) and its part inside it
+(length L - r) are separate segments, each with its own floating frame (eqs. 14-15).
+
+Every frame is a CasADi SX expression of the generalised coordinates q, built as
+T_0^i = T_0^{(i-1)'e} T_DH,i (joint) and T_0^{i'}(s) = T_0^i T_i^{i'}(s) (the flexibility matrix
+of the link at station s, eqs. 6, 14, 15, 17).
+"""
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from . import transforms as tf
+from .beams import BendingModes, SineModes, SlopeModes, shortening_matrices
+from .errors import ModelFileError
+
+__all__ = ["Joint", "Segment", "Link", "Body", "Chain"]
+
+# Beam-canonical axes (eq. 6: neutral axis along x) -> link axes. For a link along z the
+# first bending plane (beam y) is the link's x, the second (beam z) its y, torsion about z.
+_AXIS = {
+    "x": np.eye(3),
+    "z": np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+}
+
+
+def _block(R):
+    T = np.eye(4)
+    T[:3, :3] = R
+    return T
+
+
+@dataclass
+class Joint:
+    name: str
+    type: str  # "revolute" | "prismatic"
+    convention: str  # "standard" | "modified"
+    alpha: float
+    a: float
+    d: float
+    theta_offset: float
+    damping: float
+    drive_inertia: float
+
+    def matrix(self, qj):
+        """The joint's DH matrix. A prismatic joint's variable slides its link, not the frame."""
+        theta = self.theta_offset + (qj if self.type == "revolute" else 0)
+        dh = tf.dh_modified if self.convention == "modified" else tf.dh_standard
+        return dh(theta, ca.SX(self.d), self.a, self.alpha)
+
+
+@dataclass
+class Segment:
+    """A beam-like part of a link: the whole of a revolute link, or the outside or inside
+    part of a prismatic one. Stations are xi in [0, 1] from the clamped end (s = xi * length).
+    """
+
+    part: str  # "whole" | "outside" | "inside"
+    flexible: bool
+    bending: tuple = (0, 0)  # modes per plane (beam y, beam z)
+    torsion: int = 0
+    axial: int = 0
+    timoshenko: bool = False
+    shortening: bool = True
+    rotation: str = "small"
+    names: dict = field(default_factory=dict)
+    offset: int = 0  # index of this segment's first coordinate in q
+
+    @cached_property
+    def shapes(self):
+        """(shape family, count, field kind) in coordinate order."""
+        out = []
+        for plane in range(2):
+            out.append((BendingModes(self.bending[plane]), "bend", plane))
+        if self.timoshenko:
+            for plane in range(2):
+                out.append((SlopeModes(self.bending[plane]), "rot", plane))
+        out.append((SineModes(self.torsion), "torsion", 0))
+        out.append((SineModes(self.axial), "axial", 0))
+        return [(s, kind, plane) for s, kind, plane in out if s.n > 0]
+
+    @property
+    def n(self):
+        return sum(s.n for s, _, _ in self.shapes)
+
+    def coordinate_names(self):
+        names = []
+        for shapes, kind, plane in self.shapes:
+            key = {"bend": "bending", "rot": "rotation"}.get(kind, kind)
+            given = self.names.get(key)
+            prefix = given[plane] if isinstance(given, list) else given
+            names += [f"{prefix}{k + 1}" for k in range(shapes.n)]
+        return names
+
+    def slices(self):
+        """{(kind, plane): slice into q} of this segment's fields."""
+        out, start = {}, self.offset
+        for shapes, kind, plane in self.shapes:
+            out[(kind, plane)] = (shapes, slice(start, start + shapes.n))
+            start += shapes.n
+        return out
+
+    def local_matrix(self, q, length, xi, delta=0):
+        """Flexibility matrix (beam-canonical axes, eq. 6) at station xi of a beam of the given
+        length, with the station moved by a small ``delta`` along the axis (first order), so
+        that d/ds of the station frame is the derivative in ``delta`` at 0."""
+        h = delta / length  # the change of xi
+        fields = self.slices()
+
+        def value(kind, plane, d=0):
+            if (kind, plane) not in fields:
+                return 0
+            shapes, sl = fields[(kind, plane)]
+            x = q[sl]
+            return (ca.dot(ca.DM(shapes(xi, d)[:, 0]), x)
+                    + h * ca.dot(ca.DM(shapes(xi, d + 1)[:, 0]), x))
+
+        v = value("bend", 0)
+        w = value("bend", 1)
+        dv = value("bend", 0, 1) / length
+        dw = value("bend", 1, 1) / length
+        if self.timoshenko:
+            psi_y, psi_z = value("rot", 0), value("rot", 1)
+        else:
+            psi_y, psi_z = dv, dw
+        psi_x = value("torsion", 0)
+        u = value("axial", 0)
+        if self.shortening:
+            for plane in range(2):
+                if ("bend", plane) not in fields:
+                    continue
+                shapes, sl = fields[("bend", plane)]
+                S = ca.DM(shortening_matrices(shapes, [xi])[0])
+                qs = q[sl]
+                slope = ca.dot(ca.DM(shapes(xi, 1)[:, 0]), qs)  # d/dxi of the integral's end
+                u = u - (ca.mtimes([qs.T, S, qs]) + h * slope**2) / (2 * length)
+        return tf.beam_flexibility_matrix(xi * length + delta, u, v, w, psi_x, psi_y, psi_z,
+                                          rotation=self.rotation)
+
+
+@dataclass
+class Link:
+    name: str
+    index: int  # 0-based position in the chain; also its joint's index
+    flexible: bool
+    axis: str
+    length: float
+    prismatic: bool
+    # rigid links: a lumped body in the link frame (revolute) or the distal frame (prismatic)
+    mass: float = 0.0
+    com: tuple = (0.0, 0.0, 0.0)
+    inertia: tuple = (0.0, 0.0, 0.0)  # about the frame origin, frame axes
+    # flexible links
+    E: float = 0.0
+    G: float = 0.0
+    density: float = 0.0
+    diameter: float = 0.0
+    shear_factor: float = 0.9
+    structural_damping: float = 0.0
+    quadrature: int = 8
+    segments: list = field(default_factory=list)
+
+    @property
+    def area(self):
+        return np.pi * self.diameter**2 / 4
+
+    @property
+    def second_moment(self):
+        """I of the solid round section about a diameter, m^4."""
+        return np.pi * self.diameter**4 / 64
+
+    @property
+    def polar_moment(self):
+        """J of the solid round section, m^4."""
+        return np.pi * self.diameter**4 / 32
+
+    @property
+    def axis_matrix(self):
+        return _AXIS[self.axis]
+
+
+@dataclass
+class Body:
+    name: str
+    link: int
+    at: str  # "tip" | "inner"
+    mass: float
+    offset: tuple
+    inertia: tuple = None  # about the mass centre, frame axes; None for a point mass
+
+
+class Chain:
+    """A validated chain: joints, links, bodies, coordinates, and its forward kinematics."""
+
+    def __init__(self, clean, where="model"):
+        self.name = clean["name"]
+        self.description = clean["description"]
+        self.gravity = clean["gravity"]
+        j = clean["joints"]
+        self.joints = [
+            Joint(
+                name=j["names"][i],
+                type=j["types"][i],
+                convention=j["convention"][i],
+                alpha=np.deg2rad(j["alpha_deg"][i]),
+                a=j["a"][i],
+                d=j["d"][i],
+                theta_offset=np.deg2rad(j["theta_offset_deg"][i]),
+                damping=j["damping"][i],
+                drive_inertia=j["drive_inertia"][i],
+            )
+            for i in range(len(j["names"]))
+        ]
+        self.links = []
+        offset = len(self.joints)
+        names = list(j["names"])
+        for i, spec in enumerate(clean["links"]):
+            link, offset = self._make_link(i, spec, offset, where)
+            self.links.append(link)
+            for seg in link.segments:
+                names += seg.coordinate_names()
+        if len(set(names)) != len(names):
+            raise ModelFileError(f"{where}: two coordinates share a name ({', '.join(names)}).")
+        self.coordinates = names
+        self.bodies = []
+        for name, spec in clean["bodies"].items():
+            link = int(spec["attach"][4:]) - 1
+            if spec["at"] == "inner" and not self.links[link].prismatic:
+                raise ModelFileError(
+                    f"{where}: key '{name}.at' is 'inner' but {spec['attach']} is not on a "
+                    "prismatic joint."
+                )
+            self.bodies.append(
+                Body(name, link, spec["at"], spec["mass"], tuple(spec["offset"]),
+                     None if spec["inertia"] is None else tuple(spec["inertia"]))
+            )
+
+    def _make_link(self, i, spec, offset, where):
+        name = f"link{i + 1}"
+        prismatic = self.joints[i].type == "prismatic"
+        if prismatic and spec["axis"] != "z":
+            raise ModelFileError(f"{where}: key '{name}.axis' must be 'z' on a prismatic joint.")
+        if spec["type"] == "rigid":
+            link = Link(name, i, False, spec["axis"], spec["length"], prismatic,
+                        mass=spec["mass"], com=tuple(spec["com"]), inertia=tuple(spec["inertia"]))
+            return link, offset
+        link = Link(
+            name, i, True, spec["axis"], spec["length"], prismatic,
+            E=spec["E"], G=spec["G"], density=spec["density"], diameter=spec["diameter"],
+            shear_factor=spec["shear_factor"], structural_damping=spec["structural_damping"],
+            quadrature=spec["quadrature"],
+        )
+        modes, given = spec["modes"], spec["names"]
+        bending = tuple(modes["bending"])
+        timoshenko = spec["theory"] == "timoshenko"
+        plane_letters = ("v", "w") if spec["axis"] == "x" else ("u", "v")
+        defaults = {
+            "bending": [f"{c}{i + 1}_" for c in plane_letters],
+            "rotation": [f"psi{c}{i + 1}_" for c in plane_letters],
+            "torsion": f"phi{i + 1}_",
+            "axial": f"a{i + 1}_",
+        }
+        names = {k: given.get(k) or defaults[k] for k in defaults}
+        for key in ("bending", "rotation"):
+            if len(names[key]) != 2:
+                raise ModelFileError(f"{where}: key '{name}.names.{key}' must list 2 prefixes.")
+        parts = [("outside", True), ("inside", spec["inside"] == "flexible")] if prismatic \
+            else [("whole", True)]
+        for part, flexible in parts:
+            seg_names = names if part != "inside" else {
+                k: ([p + "in" for p in v] if isinstance(v, list) else v + "in")
+                for k, v in names.items()
+            }
+            seg = Segment(part, flexible, bending if flexible else (0, 0),
+                          modes["torsion"] if flexible else 0, modes["axial"] if flexible else 0,
+                          timoshenko, spec["shortening"], spec["rotation"], seg_names, offset)
+            offset += seg.n
+            link.segments.append(seg)
+        return link, offset
+
+    # ------------------------------------------------------------------ kinematics
+    @property
+    def nq(self):
+        return len(self.coordinates)
+
+    @property
+    def njoints(self):
+        return len(self.joints)
+
+    def segment_length(self, q, link, seg):
+        """Current length of a segment: L (whole), r (outside) or L - r (inside)."""
+        if seg.part == "whole":
+            return ca.SX(link.length)
+        r = q[link.index]
+        return r if seg.part == "outside" else link.length - r
+
+    def segment_frame(self, q, base, link, seg, xi, delta=0):
+        """4x4 frame in {0} of the section at station xi of a segment, given its link frame."""
+        A = _block(link.axis_matrix)
+        length = self.segment_length(q, link, seg)
+        if seg.flexible:
+            local = seg.local_matrix(q, length, xi, delta)
+        else:
+            local = ca.SX(tf.homogeneous(np.eye(3), [0, 0, 0]))
+            local[0, 3] = xi * length + delta
+        T = ca.DM(A) @ local @ ca.DM(A.T)
+        if seg.part == "inside":
+            T = ca.DM(tf.INSIDE_FLIP) @ T
+        return base @ T
+
+    def link_frames(self, q):
+        """For each link: (its joint frame {i} in {0}, its distal frame in {0})."""
+        out = []
+        prev = ca.SX.eye(4)
+        for joint, link in zip(self.joints, self.links):
+            base = prev @ joint.matrix(q[link.index])
+            distal = self.distal_frame(q, base, link)
+            out.append((base, distal))
+            prev = distal
+        return out
+
+    def distal_frame(self, q, base, link):
+        if link.flexible:
+            return self.segment_frame(q, base, link, link.segments[0], 1.0)
+        T = ca.SX.eye(4)
+        shift = q[link.index] if link.prismatic else link.length
+        T[:3, 3] = ca.DM(link.axis_matrix[:, 0] if not link.prismatic else [0, 0, 1]) * shift
+        return base @ T
+
+    def inner_frame(self, q, base, link):
+        """Frame at the inner end of a prismatic link (z = r - L in its joint frame)."""
+        if link.flexible and len(link.segments) > 1:
+            return self.segment_frame(q, base, link, link.segments[1], 1.0)
+        T = ca.SX.eye(4)
+        T[2, 3] = q[link.index] - link.length
+        return base @ T
+
+    def frames(self, q):
+        """Named frames in {0}: "0", "1".."N" (joint frames), "Ne"/"N+1" (distal), "tip"."""
+        out = {"0": ca.SX.eye(4)}
+        pairs = self.link_frames(q)
+        for i, (base, distal) in enumerate(pairs):
+            out[str(i + 1)] = base
+            out[f"{i + 1}e"] = distal
+        out[str(len(pairs) + 1)] = pairs[-1][1]
+        out["tip"] = pairs[-1][1]
+        return out
+
+    @cached_property
+    def q_symbol(self):
+        return ca.SX.sym("q", self.nq)
+
+    @cached_property
+    def frames_function(self):
+        q = self.q_symbol
+        frames = self.frames(q)
+        names = list(frames)
+        return ca.Function("frames", [q], [frames[n] for n in names], ["q"], names)
+
+    def station_function(self, link_index, part="outside", xi=1.0):
+        """CasADi Function q -> 4x4 frame in {0} of a station of one link's segment."""
+        q = self.q_symbol
+        base = self.link_frames(q)[link_index][0]
+        link = self.links[link_index]
+        segs = {s.part: s for s in link.segments} if link.flexible else {}
+        if not segs:
+            raise ValueError(f"{link.name} is rigid: it has no stations.")
+        if part not in segs:
+            raise ValueError(f"{link.name} has no {part!r} part (it has {', '.join(segs)}).")
+        T = self.segment_frame(q, base, link, segs[part], float(xi))
+        return ca.Function("station", [q], [T], ["q"], ["T"])
+
+
+def centerline_function(chain, points=21):
+    """CasADi Function q -> (3, K) points along the neutral axes of the whole chain.
+
+    Rigid links are drawn from their joint frame's origin to their distal frame's origin;
+    flexible segments are sampled at ``points`` stations (inside parts from the inner end).
+    """
+    q = chain.q_symbol
+    cols = [ca.DM.zeros(3)]
+    for (base, distal), link in zip(chain.link_frames(q), chain.links):
+        if not link.flexible:
+            if link.prismatic:
+                cols.append(chain.inner_frame(q, base, link)[:3, 3])
+            cols += [base[:3, 3], distal[:3, 3]]
+            continue
+        for seg in reversed(link.segments):
+            xis = np.linspace(0.0, 1.0, points)
+            if seg.part == "inside":
+                xis = xis[::-1]
+            cols += [chain.segment_frame(q, base, link, seg, float(x))[:3, 3] for x in xis]
+    return ca.Function("centerline", [q], [ca.horzcat(*cols)], ["q"], ["points"])

@@ -1,0 +1,149 @@
+"""The ``flexarm`` command line.
+
+Every error that comes from bad input is printed as one sentence (``flexarm: error: ...``)
+with a non-zero exit status, and no traceback.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FlexarmError
+from .spec import parse_value
+
+__all__ = ["main"]
+
+
+def _add_model_args(p):
+    p.add_argument("--model", default="spherical_rrp",
+                   help="model TOML path or bundled model name (default: spherical_rrp)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a model key, value parsed as TOML, e.g. "
+                        "--set payload.offset=[-0.0707,-0.0707,0] (repeatable)")
+
+
+def _overrides(args):
+    out = {}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise FlexarmError(f"--set takes KEY=VALUE, got {item!r}.")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
+def _load(args):
+    from .model import load_model
+
+    return load_model(args.model, _overrides(args))
+
+
+def _default_q(model):
+    q = np.zeros(model.nq)
+    for joint, link in zip(model.chain.joints, model.chain.links):
+        if joint.type == "prismatic":
+            q[link.index] = link.length / 2
+    return q
+
+
+def _q_arg(model, values):
+    if values is None:
+        return _default_q(model)
+    return model.check_q(values)
+
+
+def _print_json(obj):
+    print(json.dumps(obj, indent=None, sort_keys=False))
+
+
+def cmd_fk(args):
+    model = _load(args)
+    q = _q_arg(model, args.q)
+    frames = model.frames(q)
+    if args.json:
+        named = {k: v.tolist() for k, v in frames.items() if k != "tip"}
+        _print_json({"model": model.name, "q": dict(zip(model.coordinates, q.tolist())),
+                     "tip": frames["tip"].tolist(), "frames": named})
+        return 0
+    np.set_printoptions(precision=6, suppress=True)
+    print(f"{model.name}: q = " + ", ".join(f"{n}={v:g}" for n, v in zip(model.coordinates, q)))
+    for name, T in frames.items():
+        print(f"frame {name}:\n{T}")
+    return 0
+
+
+def cmd_modes(args):
+    model = _load(args)
+    q = _q_arg(model, args.q)
+    f = model.natural_frequencies(q)
+    if args.json:
+        _print_json({"model": model.name, "q": dict(zip(model.coordinates, q.tolist())),
+                     "frequencies_hz": f.tolist()})
+        return 0
+    print(f"{model.name}: natural frequencies with the joints locked, about the static "
+          f"deflection at q = ({', '.join(f'{v:g}' for v in q[: model.ntau])})")
+    for k, v in enumerate(f, 1):
+        print(f"  mode {k}: {v:10.3f} Hz")
+    return 0
+
+
+def cmd_demo(args):
+    from .plots import plot_arm_shapes
+
+    model = _load(args)
+    q = _default_q(model)
+    q[: model.ntau] = [0.6, 0.5, 0.5][: model.ntau] if model.name == "spherical_rrp" else q[: model.ntau]
+    if model.flexible_index:
+        q[model.flexible_index[0]] = 0.05  # a visible first-mode deflection
+    out = Path(args.out)
+    path = plot_arm_shapes(model, q, out / f"{model.name}_shapes.png")
+    print(f"wrote {path}")
+    return 0
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        prog="flexarm",
+        description="Flexible robot manipulators by the structural flexibility matrix method.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser("fk", help="forward kinematics: the frames of a configuration")
+    _add_model_args(p)
+    p.add_argument("--q", type=float, nargs="+", metavar="Q",
+                   help="generalised coordinates in the model's order (default: joints at zero, "
+                        "prismatic joints mid-stroke, no deformation)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_fk)
+    p = sub.add_parser("modes", help="natural frequencies of the flexible links, joints locked")
+    _add_model_args(p)
+    p.add_argument("--q", type=float, nargs="+", metavar="Q", help="configuration (as for fk)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_modes)
+    p = sub.add_parser("demo", help="draw the arm's flexible and rigid shapes (PNG)")
+    _add_model_args(p)
+    p.add_argument("--out", default="results", help="output folder (default: results)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return args.func(args)
+    except FlexarmError as exc:
+        print(f"flexarm: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("flexarm: interrupted; finished results are on disk.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

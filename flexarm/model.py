@@ -1,0 +1,213 @@
+"""The model object users work with: numpy in, numpy out, CasADi underneath."""
+
+import math
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import eigh
+
+from .chain import Chain
+from .errors import StateError
+from .lagrange import derive
+from .spec import read_model_file
+
+__all__ = ["Model", "load_model"]
+
+
+def load_model(spec, overrides=None):
+    """Load a robot model.
+
+    Parameters
+    ----------
+    spec : str or Path
+        A TOML path or the name of a bundled model (``"spherical_rrp"``,
+        ``"two_link_flexible"``, ``"revolute_prismatic"``).
+    overrides : dict, optional
+        Dotted TOML keys to values, e.g. ``{"payload.offset": [-0.0707, -0.0707, 0]}``.
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    flexarm.ModelFileError
+        For an unknown, missing or ill-typed key or a bad value (a ``ValueError``).
+    """
+    raw, clean, path = read_model_file(spec, overrides)
+    return Model(Chain(clean, str(path)), raw=raw, path=path, overrides=dict(overrides or {}))
+
+
+class Model:
+    """Equations of motion of a chain with flexible links.
+
+    Attributes
+    ----------
+    coordinates : list of str
+        Names of the generalised coordinates, in order (joints first, then modal coordinates).
+    nq : int
+        Number of generalised coordinates.
+    dynamics : flexarm.lagrange.Dynamics
+        The CasADi Functions (``mass_matrix``, ``explicit``, ``ode``, ``implicit``,
+        ``energy``...).
+    """
+
+    def __init__(self, chain, raw=None, path=None, overrides=None):
+        self.chain = chain
+        self.raw = raw or {}
+        self.path = path
+        self.overrides = overrides or {}
+        self.name = chain.name
+        self.coordinates = list(chain.coordinates)
+        self.nq = chain.nq
+        self.ntau = chain.njoints
+        self.joint_names = [j.name for j in chain.joints]
+        self.flexible_index = []
+        for link in chain.links:
+            for seg in link.segments:
+                self.flexible_index += list(range(seg.offset, seg.offset + seg.n))
+
+    @cached_property
+    def dynamics(self):
+        return derive(self.chain)
+
+    # ------------------------------------------------------------------ checks
+    def check_q(self, q, what="q"):
+        """Validate a configuration: its size, finiteness and the stroke of prismatic joints."""
+        q = np.asarray(q, dtype=float).ravel()
+        if q.size != self.nq:
+            raise StateError(
+                f"{what} must have {self.nq} entries ({', '.join(self.coordinates)}), got {q.size}."
+            )
+        if not np.all(np.isfinite(q)):
+            raise StateError(f"{what} has a non-finite entry.")
+        for joint, link in zip(self.chain.joints, self.chain.links):
+            if joint.type == "prismatic":
+                r = q[link.index]
+                if not 0.0 < r < link.length:
+                    raise StateError(
+                        f"the protruding length {joint.name} = {r:g} m is outside the stroke "
+                        f"(0, {link.length:g}) m of {link.name}."
+                    )
+        return q
+
+    def _vector(self, x, n, what):
+        x = np.asarray(x, dtype=float).ravel()
+        if x.size != n:
+            raise StateError(f"{what} must have {n} entries, got {x.size}.")
+        if not np.all(np.isfinite(x)):
+            raise StateError(f"{what} has a non-finite entry.")
+        return x
+
+    def stroke(self):
+        """{joint name: (0, L)} of each prismatic joint."""
+        return {j.name: (0.0, self.chain.links[i].length)
+                for i, j in enumerate(self.chain.joints) if j.type == "prismatic"}
+
+    # ------------------------------------------------------------------ numeric API
+    def mass_matrix(self, q):
+        """Mass matrix M(q), (nq, nq); raises if it is not positive definite at q."""
+        M = np.array(self.dynamics.mass_matrix(self.check_q(q)))
+        try:
+            np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            raise StateError(
+                f"the mass matrix of {self.name} is not positive definite at q = {list(q)}."
+            ) from None
+        return M
+
+    def kinetic_energy(self, q, qd):
+        """Kinetic energy T(q, qd), J."""
+        e = self.dynamics.energy(self.check_q(q), self._vector(qd, self.nq, "qd"))
+        return float(e[0])
+
+    def potential_energy(self, q):
+        """Potential energy V(q) = gravity + strain, J (datum: the x0-y0 plane)."""
+        e = self.dynamics.energy(self.check_q(q), np.zeros(self.nq))
+        return float(e[1])
+
+    def accelerations(self, q, qd, tau=None):
+        """Generalised accelerations qdd from the explicit equations of motion."""
+        tau = np.zeros(self.ntau) if tau is None else self._vector(tau, self.ntau, "tau")
+        self.mass_matrix(q)
+        out = self.dynamics.explicit(self.check_q(q), self._vector(qd, self.nq, "qd"), tau)
+        return np.array(out).ravel()
+
+    def frame(self, q, name="tip"):
+        """4x4 homogeneous matrix in {0} of a named frame ("0".."N", "Ne", "N+1", "tip")."""
+        f = self.chain.frames_function
+        if name not in f.name_out():
+            raise ValueError(f"no frame named {name!r}; frames are {', '.join(f.name_out())}.")
+        return np.array(f(q=self.check_q(q))[name])
+
+    def frames(self, q):
+        """All named frames, {name: 4x4 array}."""
+        out = self.chain.frames_function(q=self.check_q(q))
+        return {k: np.array(v) for k, v in out.items()}
+
+    def static_equilibrium(self, q, tol=1e-12, max_iter=50):
+        """Configuration with the joints of q and the flexible coordinates in static equilibrium
+        under gravity (dV/dq_f = 0), by Newton's method from q's flexible coordinates."""
+        q = self.check_q(q).copy()
+        fi = self.flexible_index
+        if not fi:
+            return q
+        grad = ca.Function("dV", [self.dynamics.symbols["q"]],
+                           [ca.gradient(self.dynamics.symbols["V"], self.dynamics.symbols["q"])])
+        for _ in range(max_iter):
+            g = np.array(grad(q)).ravel()[fi]
+            K = np.array(self.dynamics.stiffness(q))[np.ix_(fi, fi)]
+            step = np.linalg.solve(K, g)
+            q[fi] -= step
+            if np.max(np.abs(step)) < tol:
+                break
+        return q
+
+    def natural_frequencies(self, q, equilibrium=True):
+        """Natural frequencies (Hz) of the flexible coordinates with the joints locked.
+
+        Linearised about the static configuration at the joint values of q (the flexible
+        coordinates are first brought to static equilibrium under gravity when
+        ``equilibrium``), so gravity's geometric stiffening (through the shortening of
+        eq. 21) is included. Sorted ascending.
+        """
+        qs = self.static_equilibrium(q) if equilibrium else self.check_q(q)
+        fi = self.flexible_index
+        if not fi:
+            return np.array([])
+        M = np.array(self.dynamics.mass_matrix(qs))[np.ix_(fi, fi)]
+        K = np.array(self.dynamics.stiffness(qs))[np.ix_(fi, fi)]
+        w2 = eigh(K, M, eigvals_only=True)
+        return np.sqrt(np.clip(w2, 0, None)) / (2 * math.pi)
+
+    @property
+    def parameters(self):
+        """Effective parameter values (SI units), as read from the file after overrides."""
+        return _effective_parameters(self.chain)
+
+
+def _effective_parameters(chain):
+    out = {"name": chain.name, "gravity_m_s2": chain.gravity, "coordinates": chain.coordinates}
+    for j in chain.joints:
+        out[f"joint.{j.name}"] = dict(
+            type=j.type, convention=j.convention, alpha_rad=j.alpha, a_m=j.a, d_m=j.d,
+            theta_offset_rad=j.theta_offset, damping=j.damping, drive_inertia=j.drive_inertia,
+        )
+    for link in chain.links:
+        if link.flexible:
+            out[link.name] = dict(
+                length_m=link.length, diameter_m=link.diameter, E_Pa=link.E, G_Pa=link.G,
+                density_kg_m3=link.density, structural_damping_s=link.structural_damping,
+                mass_kg=link.density * link.area * link.length, quadrature=link.quadrature,
+                segments=[dict(part=s.part, flexible=s.flexible, coordinates=s.coordinate_names())
+                          for s in link.segments],
+            )
+        else:
+            out[link.name] = dict(mass_kg=link.mass, com_m=list(link.com),
+                                  inertia_kg_m2=list(link.inertia), length_m=link.length)
+    for b in chain.bodies:
+        out[b.name] = dict(link=chain.links[b.link].name, at=b.at, mass_kg=b.mass,
+                           offset_m=list(b.offset),
+                           inertia_kg_m2=None if b.inertia is None else list(b.inertia))
+    return out

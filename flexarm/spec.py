@@ -1,0 +1,393 @@
+"""Robot description files (TOML): reading, validation and dotted-key overrides.
+
+A model file is data: it names the joints (Denavit-Hartenberg parameters), one table per link
+(``link1`` ... ``linkN``, rigid or flexible) and any number of bodies (point masses or rigid
+bodies) attached to a link. Every key is checked against the schema below; an unknown,
+missing or ill-typed key raises :class:`~flexarm.errors.ModelFileError` naming the file and
+the key. Overrides (``{"payload.mass": 0.3}``) are applied before validation, so they obey
+the same rules.
+"""
+
+import copy
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import ModelFileError, OverrideError
+
+__all__ = ["MODELS_DIR", "resolve_model_path", "read_model_file", "apply_overrides", "parse_value"]
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+_LINK = re.compile(r"^link([1-9][0-9]*)$")
+_COMPONENTS = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass(frozen=True)
+class Field:
+    """One key of the schema: its kind, whether it is required, and its default."""
+
+    kind: str  # number, positive, nonneg, int, bool, str, vector3, nonneg3, list, table
+    required: bool = True
+    default: object = None
+    choices: tuple = ()
+    describe: str = ""
+
+
+_N, _P, _NN = "number", "positive", "nonneg"
+
+JOINTS = {
+    "names": Field("list_str"),
+    "types": Field("list_choice", choices=("revolute", "prismatic")),
+    "convention": Field("str_or_list", choices=("standard", "modified")),
+    "alpha_deg": Field("list_number", False),
+    "a": Field("list_number", False),
+    "d": Field("list_number", False),
+    "theta_offset_deg": Field("list_number", False),
+    "damping": Field("list_nonneg", False),
+    "drive_inertia": Field("list_nonneg", False),
+}
+
+RIGID_LINK = {
+    "type": Field("str", choices=("rigid", "flexible")),
+    "mass": Field(_NN),
+    "com": Field("vector3", False, (0.0, 0.0, 0.0)),
+    "inertia": Field("nonneg3", False, (0.0, 0.0, 0.0)),
+    "axis": Field("str", False, "x", choices=("x", "z")),
+    "length": Field(_NN, False, 0.0),
+}
+
+MODES = {
+    "bending": Field("modes", False, 0),
+    "torsion": Field("int", False, 0),
+    "axial": Field("int", False, 0),
+}
+
+NAMES = {
+    "bending": Field("list_str", False),
+    "rotation": Field("list_str", False),
+    "torsion": Field("str", False),
+    "axial": Field("str", False),
+}
+
+FLEXIBLE_LINK = {
+    "type": Field("str", choices=("rigid", "flexible")),
+    "axis": Field("str", choices=("x", "z")),
+    "length": Field(_P),
+    "diameter": Field(_P),
+    "E": Field(_P),
+    "G": Field(_P),
+    "density": Field(_P),
+    "structural_damping": Field(_NN, False, 0.0),
+    "theory": Field("str", False, "euler-bernoulli", choices=("euler-bernoulli", "timoshenko")),
+    "shear_factor": Field(_P, False, 0.9),
+    "rotation": Field("str", False, "small", choices=("small", "finite")),
+    "inside": Field("str", False, "rigid", choices=("rigid", "flexible")),
+    "shortening": Field("bool", False, True),
+    "quadrature": Field("int", False, 8),
+    "modes": Field("table", False, {}),
+    "names": Field("table", False, {}),
+}
+
+BODY = {
+    "attach": Field("str"),
+    "at": Field("str", False, "tip", choices=("tip", "inner")),
+    "mass": Field(_NN),
+    "offset": Field("vector3", False, (0.0, 0.0, 0.0)),
+    "inertia": Field("nonneg3", False),
+}
+
+TOP = {
+    "name": Field("str"),
+    "description": Field("str", False, ""),
+    "gravity": Field(_NN),
+    "joints": Field("table"),
+}
+
+_SUBTABLES = {"modes": MODES, "names": NAMES}
+
+
+def resolve_model_path(spec):
+    """Path of a model given as a TOML path or as the name of a bundled model."""
+    path = Path(spec)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ModelFileError(f"model file {spec} does not exist.")
+        return path
+    bundled = MODELS_DIR / f"{spec}.toml"
+    if bundled.is_file():
+        return bundled
+    names = ", ".join(sorted(p.stem for p in MODELS_DIR.glob("*.toml")))
+    raise ModelFileError(f"no model named {spec!r}: give a TOML path or one of {names}.")
+
+
+def _table_schema(key, table):
+    """The schema of a top-level table, chosen by its name and its 'type'/'attach' keys."""
+    if key == "joints":
+        return JOINTS
+    if _LINK.match(key):
+        return FLEXIBLE_LINK if table.get("type") == "flexible" else RIGID_LINK
+    return BODY
+
+
+def _is_number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check(where, key, field, value):
+    """Validate one value against its field; returns the cleaned value or raises."""
+
+    def bad(what):
+        raise ModelFileError(f"{where}: key '{key}' must be {what}, got {value!r}.")
+
+    k = field.kind
+    if k in (_N, _P, _NN):
+        if not _is_number(value) or not math.isfinite(value):
+            bad("a finite number")
+        if k == _P and value <= 0:
+            bad("a positive number")
+        if k == _NN and value < 0:
+            bad("a non-negative number")
+        return float(value)
+    if k == "int":
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            bad("a non-negative integer")
+        return value
+    if k == "modes":
+        if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+            return [value, value]
+        if (
+            isinstance(value, list)
+            and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in value)
+        ):
+            return list(value)
+        bad("a non-negative integer or a list of two (one per bending plane)")
+    if k == "bool":
+        if not isinstance(value, bool):
+            bad("true or false")
+        return value
+    if k == "str":
+        if not isinstance(value, str):
+            bad("a string")
+        if field.choices and value not in field.choices:
+            bad("one of " + ", ".join(repr(c) for c in field.choices))
+        return value
+    if k == "str_or_list":
+        values = [value] if isinstance(value, str) else value
+        if not isinstance(values, list) or not all(v in field.choices for v in values):
+            bad("one of " + ", ".join(repr(c) for c in field.choices) + " (or a list of them)")
+        return value
+    if k in ("vector3", "nonneg3"):
+        if not isinstance(value, list) or len(value) != 3 or not all(_is_number(v) for v in value):
+            bad("a list of 3 numbers")
+        if not all(math.isfinite(v) for v in value):
+            bad("a list of 3 finite numbers")
+        if k == "nonneg3" and any(v < 0 for v in value):
+            bad("a list of 3 non-negative numbers")
+        return [float(v) for v in value]
+    if k.startswith("list_"):
+        if not isinstance(value, list):
+            bad("a list")
+        item = k[5:]
+        if item == "str" and not all(isinstance(v, str) for v in value):
+            bad("a list of strings")
+        if item == "choice" and not all(v in field.choices for v in value):
+            bad("a list of " + " or ".join(repr(c) for c in field.choices))
+        if item in ("number", "nonneg"):
+            if not all(_is_number(v) and math.isfinite(v) for v in value):
+                bad("a list of finite numbers")
+            if item == "nonneg" and any(v < 0 for v in value):
+                bad("a list of non-negative numbers")
+            return [float(v) for v in value]
+        return list(value)
+    if k == "table":
+        if not isinstance(value, dict):
+            bad("a table")
+        return value
+    raise AssertionError(k)
+
+
+def _validate_table(where, prefix, table, schema):
+    if not isinstance(table, dict):
+        raise ModelFileError(f"{where}: key '{prefix}' must be a table, got {table!r}.")
+    for key in table:
+        if key not in schema:
+            known = ", ".join(sorted(schema))
+            raise ModelFileError(f"{where}: unknown key '{prefix}.{key}' (known keys: {known}).")
+    out = {}
+    for key, field in schema.items():
+        dotted = f"{prefix}.{key}" if prefix else key
+        if key not in table:
+            if field.required:
+                raise ModelFileError(f"{where}: missing key '{dotted}'.")
+            out[key] = copy.deepcopy(field.default)
+            continue
+        out[key] = _check(where, dotted, field, table[key])
+        if field.kind == "table" and key in _SUBTABLES:
+            out[key] = _validate_table(where, dotted, out[key], _SUBTABLES[key])
+    return out
+
+
+def validate(raw, where):
+    """Check a parsed model file against the schema; returns a cleaned, defaulted copy."""
+    out = {}
+    for key, value in raw.items():
+        if key in TOP:
+            continue
+        if not isinstance(value, dict):
+            raise ModelFileError(
+                f"{where}: unknown key '{key}' (a top-level key is name, description, gravity, "
+                "joints, a link table link1..linkN or a body table)."
+            )
+    for key, field in TOP.items():
+        if key not in raw:
+            if field.required:
+                raise ModelFileError(f"{where}: missing key '{key}'.")
+            out[key] = field.default
+        else:
+            out[key] = _check(where, key, field, raw[key])
+    out["joints"] = _validate_table(where, "joints", raw["joints"], JOINTS)
+    joints = out["joints"]
+    n = len(joints["names"])
+    if n == 0:
+        raise ModelFileError(f"{where}: key 'joints.names' must list at least one joint.")
+    if len(set(joints["names"])) != n:
+        raise ModelFileError(f"{where}: key 'joints.names' has a repeated name.")
+    for key in ("types", "alpha_deg", "a", "d", "theta_offset_deg", "damping", "drive_inertia"):
+        if joints[key] is None:
+            if key == "types":
+                raise ModelFileError(f"{where}: missing key 'joints.types'.")
+            joints[key] = [0.0] * n
+        if len(joints[key]) != n:
+            raise ModelFileError(
+                f"{where}: key 'joints.{key}' must have {n} entries (one per joint), "
+                f"got {len(joints[key])}."
+            )
+    if isinstance(joints["convention"], str):
+        joints["convention"] = [joints["convention"]] * n
+    if len(joints["convention"]) != n:
+        raise ModelFileError(f"{where}: key 'joints.convention' must have {n} entries.")
+    links, bodies = {}, {}
+    for key, value in raw.items():
+        if key in TOP:
+            continue
+        schema = _table_schema(key, value)
+        table = _validate_table(where, key, value, schema)
+        if _LINK.match(key):
+            links[key] = table
+        else:
+            bodies[key] = table
+    expected = [f"link{i}" for i in range(1, n + 1)]
+    for name in expected:
+        if name not in links:
+            raise ModelFileError(f"{where}: missing key '{name}' (one link table per joint).")
+    for name in links:
+        if name not in expected:
+            raise ModelFileError(f"{where}: unknown key '{name}' (there are only {n} joints).")
+    for name, body in bodies.items():
+        if body["attach"] not in links:
+            raise ModelFileError(
+                f"{where}: key '{name}.attach' names {body['attach']!r}, which is not a link."
+            )
+    for name, link in links.items():
+        if link["type"] == "flexible" and link["quadrature"] < 2:
+            raise ModelFileError(f"{where}: key '{name}.quadrature' must be at least 2.")
+    out["links"] = [links[name] for name in expected]
+    out["bodies"] = bodies
+    return out
+
+
+def read_model_file(spec, overrides=None):
+    """Read, override and validate a model file.
+
+    Parameters
+    ----------
+    spec : str or Path
+        A TOML path or the name of a bundled model.
+    overrides : dict, optional
+        Dotted keys (``"payload.offset"``, ``"payload.offset.x"``, ``"link3.E"``) to values.
+
+    Returns
+    -------
+    raw, clean, path
+        The overridden file content, its validated form, and the file's path.
+    """
+    path = resolve_model_path(spec)
+    try:
+        with open(path, "rb") as fh:
+            raw = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelFileError(f"{path}: not valid TOML ({exc}).") from None
+    except OSError as exc:
+        raise ModelFileError(f"{path}: cannot be read ({exc.strerror}).") from None
+    raw = apply_overrides(raw, overrides or {}, str(path))
+    return raw, validate(raw, str(path)), path
+
+
+def _schema_for(raw, parts):
+    """Schema field of a dotted key, or None when the key is not one the model can have."""
+    top = parts[0]
+    if len(parts) == 1:
+        return TOP.get(top)
+    if top not in raw or not isinstance(raw[top], dict):
+        return None
+    schema = _table_schema(top, raw[top])
+    field = schema.get(parts[1])
+    if field is None:
+        return None
+    if len(parts) == 2:
+        return field
+    if parts[1] in _SUBTABLES and len(parts) == 3:
+        return _SUBTABLES[parts[1]].get(parts[2])
+    return None
+
+
+def apply_overrides(raw, overrides, where="model"):
+    """Return a copy of ``raw`` with dotted-key overrides applied.
+
+    A key must be one the schema knows for that table; ``payload.offset.x`` (or ``.0``) sets
+    one component of a 3-vector. Values are checked later, with the whole file.
+    """
+    out = copy.deepcopy(raw)
+    for key, value in overrides.items():
+        if not isinstance(key, str) or not key:
+            raise OverrideError(f"override key {key!r} is not a dotted key.")
+        parts = key.split(".")
+        component = None
+        field = _schema_for(out, parts)
+        if field is None and len(parts) >= 3 and parts[-1] in ("x", "y", "z", "0", "1", "2"):
+            field = _schema_for(out, parts[:-1])
+            if field is not None and field.kind in ("vector3", "nonneg3"):
+                component = _COMPONENTS.get(parts[-1], None)
+                component = int(parts[-1]) if component is None else component
+                parts = parts[:-1]
+            else:
+                field = None
+        if field is None:
+            raise OverrideError(f"unknown override key '{key}' for {where}.")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        if component is not None:
+            if not _is_number(value):
+                raise OverrideError(f"override '{key}' must be a number, got {value!r}.")
+            vec = list(node.get(parts[-1], copy.deepcopy(field.default) or [0.0, 0.0, 0.0]))
+            vec[component] = value
+            node[parts[-1]] = vec
+        else:
+            if isinstance(value, tuple):
+                value = list(value)
+            if hasattr(value, "tolist"):
+                value = value.tolist()
+            node[parts[-1]] = value
+    return out
+
+
+def parse_value(text):
+    """Parse the value of a ``--set KEY=VALUE`` option as TOML (falls back to a string)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
