@@ -1,0 +1,73 @@
+"""The command line: JSON contracts, and bad input as one sentence without a traceback."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "flexarm.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_help_lists_subcommands():
+    out = run("--help")
+    assert out.returncode == 0
+    for cmd in ("fk", "modes", "demo"):
+        assert cmd in out.stdout
+
+
+@pytest.mark.parametrize("model,q", [
+    ("spherical_rrp", [0.3, 0.5, 0.4, 0.01, 0, 0, 0, 0.001, 0]),
+    ("two_link_flexible", [0.1, 0.2] + [0.0] * 8),
+    ("revolute_prismatic", [0.1, 0.2] + [0.0] * 24),
+])
+def test_fk_json(model, q):
+    out = run("fk", "--model", model, "--q", *map(str, q), "--json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    tip = np.array(data["tip"])
+    assert tip.shape == (4, 4)
+    assert np.allclose(tip[3], [0, 0, 0, 1])
+    assert "0" in data["frames"] and all(np.array(v).shape == (4, 4) for v in data["frames"].values())
+
+
+def test_fk_spherical_tip_is_frame_4():
+    out = run("fk", "--q", "0", "0", "0.4", "0", "0", "0", "0", "0", "0", "--json")
+    data = json.loads(out.stdout)
+    assert data["tip"] == data["frames"]["4"]
+    assert data["tip"][0][3] == pytest.approx(0.533 + 0.4)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("fk", "--q", "1", "2"), "must have 9 entries"),
+    (("fk", "--model", "nowhere.toml"), "does not exist"),
+    (("fk", "--q", "0", "0", "0.9", "0", "0", "0", "0", "0", "0"), "outside the stroke"),
+    (("modes", "--set", "payload.colour=1"), "unknown override key"),
+    (("modes", "--set", "link3.E=-1"), "'link3.E' must be a positive number"),
+    (("modes", "--set", "novalue"), "KEY=VALUE"),
+])
+def test_bad_input_is_one_sentence(args, needle):
+    out = run(*args)
+    assert out.returncode != 0
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr
+
+
+def test_modes_json_with_override():
+    out = run("modes", "--q", "0", "0", "0.4", "0", "0", "0", "0", "0", "0", "--json",
+              "--set", "payload.offset=[-0.0707,-0.0707,0]")
+    assert out.returncode == 0, out.stderr
+    f = json.loads(out.stdout)["frequencies_hz"]
+    assert len(f) == 6 and all(a <= b for a, b in zip(f, f[1:]))
+
+
+def test_demo_writes_a_png(tmp_path):
+    out = run("demo", "--out", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    png = tmp_path / "spherical_rrp_shapes.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
