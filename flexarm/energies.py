@@ -42,28 +42,50 @@ def _rate(expr, q, qd):
     return ca.jtimes(expr, q, qd)
 
 
-def _rigid_body_kinetic(T, q, qd, mass, com, inertia_diag, about_com):
-    """Kinetic energy of a rigid body fixed to the frame T.
+class _FrameMotion:
+    """Motion of a link's joint frame {i}: R, p in {0}; V = R^T pdot and W = R^T Rdot (skew
+    omega), both in {i} axes. Points of the link are then written in {i}, where their
+    expressions involve only the link's own coordinates: v = V + W rho + rho_dot (eq. 19)."""
 
-    ``inertia_diag`` is taken about the mass centre (``about_com``) or about the frame origin.
+    def __init__(self, base, q, qd):
+        self.R, self.p = base[:3, :3], base[:3, 3]
+        self.V = self.R.T @ _rate(self.p, q, qd)
+        self.W = self.R.T @ _rate(self.R, q, qd)
+
+    def velocity(self, rho, rho_dot):
+        return self.V + self.W @ rho + rho_dot
+
+    def rotation_rate(self, C, C_dot):
+        """Rate of the rotation R C of a local frame C, expressed in {i} axes (R^T d(RC)/dt)."""
+        return self.W @ C + C_dot
+
+    def height(self, rho):
+        return self.p[2] + ca.dot(self.R[2, :].T, rho)
+
+
+def _local_body(frame, motion, q, qd, mass, point, inertia, about_point):
+    """Kinetic and gravity terms of a rigid body fixed to a local frame (4x4 in {i}).
+
+    ``point`` is the mass centre (``about_point`` False: the inertia is about the frame
+    origin, a rigid link's convention) or the offset mass centre with the inertia about it.
     """
-    R, p = T[:3, :3], T[:3, 3]
-    Rd, pd = _rate(R, q, qd), _rate(p, q, qd)
-    c = ca.DM(com)
-    omega = _vee_skew(R.T @ Rd)
-    I = ca.diag(ca.DM(inertia_diag))
-    if about_com:
-        vc = pd + Rd @ c
-        return 0.5 * mass * ca.dot(vc, vc) + 0.5 * ca.mtimes([omega.T, I, omega])
-    return (0.5 * mass * ca.dot(pd, pd) + mass * ca.dot(pd, Rd @ c)
-            + 0.5 * ca.mtimes([omega.T, I, omega]))
+    C, rho = frame[:3, :3], frame[:3, 3]
+    c = ca.DM(point)
+    Cd, rhod = _rate(C, q, qd), _rate(rho, q, qd)
+    Rd = motion.rotation_rate(C, Cd)
+    omega = _vee_skew(C.T @ Rd)
+    I = ca.diag(ca.DM(inertia))
+    v_origin = motion.velocity(rho, rhod)
+    if about_point:
+        vc = v_origin + Rd @ c
+        kinetic = 0.5 * mass * ca.dot(vc, vc) + 0.5 * ca.mtimes([omega.T, I, omega])
+    else:
+        kinetic = (0.5 * mass * ca.dot(v_origin, v_origin) + mass * ca.dot(v_origin, Rd @ c)
+                   + 0.5 * ca.mtimes([omega.T, I, omega]))
+    return kinetic, mass * motion.height(rho + C @ c)
 
 
-def _height(T, com):
-    return (T @ ca.vertcat(*com, 1))[2]
-
-
-def _segment_energies(chain, q, qd, base, link, seg):
+def _segment_energies(chain, q, qd, motion, link, seg):
     """Kinetic and gravity energies of one segment by Gauss-Legendre quadrature along it."""
     rho, A = link.density, link.area
     Ix = link.second_moment
@@ -76,25 +98,25 @@ def _segment_energies(chain, q, qd, base, link, seg):
     n_nodes = link.quadrature if seg.flexible else 2  # a rigid segment's integrand is quadratic
     xi_nodes, weights = gauss_legendre(n_nodes)
     delta = ca.SX.sym("delta")
+    identity = ca.SX.eye(4)
     kinetic, gravity = 0, 0
     if seg.part == "outside":
-        s_material = q[link.index] * 0 + qd[link.index]
+        s_material = qd[link.index]
     elif seg.part == "inside":
         s_material = -qd[link.index]
     else:
         s_material = 0
     for xi, w in zip(xi_nodes, weights):
-        T_d = chain.segment_frame(q, base, link, seg, float(xi), delta)
+        T_d = chain.segment_frame(q, identity, link, seg, float(xi), delta)  # in {i}
         T = ca.substitute(T_d, delta, 0)
-        dT = ca.substitute(ca.jacobian(ca.vec(T_d), delta), delta, 0)
-        dT = ca.reshape(dT, 4, 4)
-        slip = s_material - xi * length_rate
-        p, R = T[:3, 3], T[:3, :3]
-        v = _rate(p, q, qd) + slip * dT[:3, 3]
-        Rd = _rate(R, q, qd) + slip * dT[:3, :3]
+        dT = ca.reshape(ca.substitute(ca.jacobian(ca.vec(T_d), delta), delta, 0), 4, 4)
+        slip = s_material - xi * length_rate  # material rate past the station
+        p, C = T[:3, 3], T[:3, :3]
+        v = motion.velocity(p, _rate(p, q, qd) + slip * dT[:3, 3])
+        Rd = motion.rotation_rate(C, _rate(C, q, qd) + slip * dT[:3, :3])
         dm = w * length  # quadrature weight in metres
         kinetic += 0.5 * dm * (rho * A * ca.dot(v, v) + rho * ca.trace(Rd @ S @ Rd.T))
-        gravity += dm * rho * A * chain.gravity * p[2]
+        gravity += dm * rho * A * chain.gravity * motion.height(p)
     return kinetic, gravity
 
 
@@ -142,17 +164,18 @@ def build_energies(chain, q, qd):
     g = chain.gravity
     kinetic, gravity, strain = 0, 0, 0
     flexible_index, beta = [], []
-    frames = chain.link_frames(q)
-    for (base, distal), link in zip(frames, chain.links):
+    identity = ca.SX.eye(4)
+    motions = [_FrameMotion(base, q, qd) for base, _ in chain.link_frames(q)]
+    for motion, link in zip(motions, chain.links):
         if not link.flexible:
-            body_frame = distal if link.prismatic else base
+            local = chain.distal_frame(q, identity, link) if link.prismatic else identity
             if link.mass > 0 or any(link.inertia):
-                kinetic += _rigid_body_kinetic(body_frame, q, qd, link.mass, link.com,
-                                               link.inertia, about_com=False)
-                gravity += link.mass * g * _height(body_frame, link.com)
+                k, h = _local_body(local, motion, q, qd, link.mass, link.com, link.inertia, False)
+                kinetic += k
+                gravity += g * h
             continue
         for seg in link.segments:
-            k, gr = _segment_energies(chain, q, qd, base, link, seg)
+            k, gr = _segment_energies(chain, q, qd, motion, link, seg)
             kinetic += k
             gravity += gr
             if seg.flexible and seg.n:
@@ -161,13 +184,12 @@ def build_energies(chain, q, qd):
                 beta += [link.structural_damping] * seg.n
     for body in chain.bodies:
         link = chain.links[body.link]
-        base, distal = frames[body.link]
-        T = distal if body.at == "tip" else chain.inner_frame(q, base, link)
-        if body.inertia is None:
-            kinetic += _rigid_body_kinetic(T, q, qd, body.mass, body.offset, (0, 0, 0), True)
-        else:
-            kinetic += _rigid_body_kinetic(T, q, qd, body.mass, body.offset, body.inertia, True)
-        gravity += body.mass * g * _height(T, body.offset)
+        local = (chain.distal_frame(q, identity, link) if body.at == "tip"
+                 else chain.inner_frame(q, identity, link))
+        inertia = (0.0, 0.0, 0.0) if body.inertia is None else body.inertia
+        k, h = _local_body(local, motions[body.link], q, qd, body.mass, body.offset, inertia, True)
+        kinetic += k
+        gravity += g * h
     for j, joint in enumerate(chain.joints):
         kinetic += 0.5 * joint.drive_inertia * qd[j] ** 2
     return Energies(kinetic, gravity + strain, strain, gravity, flexible_index, beta)

@@ -67,7 +67,8 @@ def test_deleting_the_flexibility_terms_recovers_the_dh_product(name, rng):
         np.testing.assert_allclose(model.frame(q, "tip"), T, atol=1e-13)
 
 
-def test_spherical_tip_with_one_mode_set(spherical, rng):
+@pytest.mark.parametrize("rotation", ["small", "finite"])
+def test_spherical_tip_with_one_mode_set(rotation, rng):
     """Tip = frame 3 moved by the mode's tip value, its slope and the shortening integral.
 
     Independent oracle: the textbook mode shape (normalised here) and scipy's adaptive
@@ -76,6 +77,7 @@ def test_spherical_tip_with_one_mode_set(spherical, rng):
     norm = textbook_mode(1.0)
     integral = quad(lambda x: (textbook_mode(x, d=1) / norm) ** 2, 0, 1, epsabs=1e-13)[0]
     slope_tip = textbook_mode(1.0, d=1) / norm
+    spherical = load_model("spherical_rrp", {"link3.rotation": rotation})
     for coord in ("u1", "v1"):
         k = spherical.coordinates.index(coord)
         t1, t2 = rng.uniform(-np.pi, np.pi, 2)
@@ -92,8 +94,10 @@ def test_spherical_tip_with_one_mode_set(spherical, rng):
         expected[2] = r - a**2 * integral / (2 * r)
         np.testing.assert_allclose(local[:3, 3], expected, atol=1e-13)
         # the section's tangent z4 tilts by the slope a * Phi'(1) / r towards the deflection
+        # (eq. 17: the slope itself with small rotations, its sine with finite ones, eq. 2)
         slope = a * slope_tip / r
-        np.testing.assert_allclose(local[along, 2], np.sin(slope), atol=1e-13)
+        expected_tilt = slope if rotation == "small" else np.sin(slope)
+        np.testing.assert_allclose(local[along, 2], expected_tilt, atol=1e-13)
 
 
 def test_inside_and_outside_portions_of_case_II_join_at_the_joint():
