@@ -22,7 +22,7 @@ from . import transforms as tf
 from .beams import BendingModes, SineModes, SlopeModes, shortening_matrices
 from .errors import ModelFileError
 
-__all__ = ["Joint", "Segment", "Link", "Body", "Chain"]
+__all__ = ["Parameters", "Joint", "Segment", "Link", "Body", "Chain"]
 
 # Beam-canonical axes (eq. 6: neutral axis along x) -> link axes. For a link along z the
 # first bending plane (beam y) is the link's x, the second (beam z) its y, torsion about z.
@@ -36,6 +36,36 @@ def _block(R):
     T = np.eye(4)
     T[:3, :3] = R
     return T
+
+
+class Parameters:
+    """The chain's physical parameters as CasADi symbols, with their values.
+
+    Masses, inertias, offsets, moduli, densities, damping and gravity enter the equations of
+    motion as symbols (the Functions take them as the input ``p``), so one derived or compiled
+    model serves every value: a sweep over payload offsets builds nothing again. Lengths,
+    diameters and mode counts shape the model and stay numbers.
+    """
+
+    def __init__(self):
+        self.names, self.values, self.symbols = [], [], []
+
+    def add(self, name, value):
+        symbol = ca.SX.sym(name.replace(".", "_"))
+        self.names.append(name)
+        self.values.append(float(value))
+        self.symbols.append(symbol)
+        return symbol
+
+    def add_vector(self, name, values):
+        return tuple(self.add(f"{name}.{c}", v) for c, v in zip("xyz", values))
+
+    @property
+    def vector(self):
+        return ca.vertcat(*self.symbols)
+
+    def value_vector(self):
+        return np.array(self.values)
 
 
 @dataclass
@@ -158,6 +188,7 @@ class Link:
     mass: float = 0.0
     com: tuple = (0.0, 0.0, 0.0)
     inertia: tuple = (0.0, 0.0, 0.0)  # about the frame origin, frame axes
+    has_body: bool = False  # a rigid link with mass or inertia
     # flexible links
     E: float = 0.0
     G: float = 0.0
@@ -203,7 +234,9 @@ class Chain:
     def __init__(self, clean, where="model"):
         self.name = clean["name"]
         self.description = clean["description"]
-        self.gravity = clean["gravity"]
+        self.spec = clean
+        self.params = P = Parameters()
+        self.gravity = P.add("gravity", clean["gravity"])
         j = clean["joints"]
         self.joints = [
             Joint(
@@ -214,8 +247,8 @@ class Chain:
                 a=j["a"][i],
                 d=j["d"][i],
                 theta_offset=np.deg2rad(j["theta_offset_deg"][i]),
-                damping=j["damping"][i],
-                drive_inertia=j["drive_inertia"][i],
+                damping=P.add(f"joints.damping.{i}", j["damping"][i]),
+                drive_inertia=P.add(f"joints.drive_inertia.{i}", j["drive_inertia"][i]),
             )
             for i in range(len(j["names"]))
         ]
@@ -238,9 +271,11 @@ class Chain:
                     f"{where}: key '{name}.at' is 'inner' but {spec['attach']} is not on a "
                     "prismatic joint."
                 )
+            inertia = None if spec["inertia"] is None else P.add_vector(f"{name}.inertia",
+                                                                         spec["inertia"])
             self.bodies.append(
-                Body(name, link, spec["at"], spec["mass"], tuple(spec["offset"]),
-                     None if spec["inertia"] is None else tuple(spec["inertia"]))
+                Body(name, link, spec["at"], P.add(f"{name}.mass", spec["mass"]),
+                     P.add_vector(f"{name}.offset", spec["offset"]), inertia)
             )
 
     def _make_link(self, i, spec, offset, where):
@@ -248,14 +283,20 @@ class Chain:
         prismatic = self.joints[i].type == "prismatic"
         if prismatic and spec["axis"] != "z":
             raise ModelFileError(f"{where}: key '{name}.axis' must be 'z' on a prismatic joint.")
+        P = self.params
         if spec["type"] == "rigid":
             link = Link(name, i, False, spec["axis"], spec["length"], prismatic,
-                        mass=spec["mass"], com=tuple(spec["com"]), inertia=tuple(spec["inertia"]))
+                        mass=P.add(f"{name}.mass", spec["mass"]),
+                        com=P.add_vector(f"{name}.com", spec["com"]),
+                        inertia=P.add_vector(f"{name}.inertia", spec["inertia"]),
+                        has_body=spec["mass"] > 0 or any(v > 0 for v in spec["inertia"]))
             return link, offset
         link = Link(
             name, i, True, spec["axis"], spec["length"], prismatic,
-            E=spec["E"], G=spec["G"], density=spec["density"], diameter=spec["diameter"],
-            shear_factor=spec["shear_factor"], structural_damping=spec["structural_damping"],
+            E=P.add(f"{name}.E", spec["E"]), G=P.add(f"{name}.G", spec["G"]),
+            density=P.add(f"{name}.density", spec["density"]), diameter=spec["diameter"],
+            shear_factor=P.add(f"{name}.shear_factor", spec["shear_factor"]),
+            structural_damping=P.add(f"{name}.structural_damping", spec["structural_damping"]),
             quadrature=spec["quadrature"],
         )
         modes, given = spec["modes"], spec["names"]

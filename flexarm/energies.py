@@ -70,11 +70,11 @@ def _local_body(frame, motion, q, qd, mass, point, inertia, about_point):
     origin, a rigid link's convention) or the offset mass centre with the inertia about it.
     """
     C, rho = frame[:3, :3], frame[:3, 3]
-    c = ca.DM(point)
+    c = ca.vertcat(*point)
     Cd, rhod = _rate(C, q, qd), _rate(rho, q, qd)
     Rd = motion.rotation_rate(C, Cd)
     omega = _vee_skew(C.T @ Rd)
-    I = ca.diag(ca.DM(inertia))
+    I = ca.diag(ca.vertcat(*inertia))
     v_origin = motion.velocity(rho, rhod)
     if about_point:
         vc = v_origin + Rd @ c
@@ -169,7 +169,7 @@ def build_energies(chain, q, qd):
     for motion, link in zip(motions, chain.links):
         if not link.flexible:
             local = chain.distal_frame(q, identity, link) if link.prismatic else identity
-            if link.mass > 0 or any(link.inertia):
+            if link.has_body:
                 k, h = _local_body(local, motion, q, qd, link.mass, link.com, link.inertia, False)
                 kinetic += k
                 gravity += g * h

@@ -19,7 +19,12 @@ __all__ = ["Dynamics", "derive"]
 
 @dataclass
 class Dynamics:
-    """CasADi Functions of the equations of motion, with named inputs and outputs."""
+    """CasADi Functions of the equations of motion, with named inputs and outputs.
+
+    The attributes ``mass_matrix`` ... ``stiffness`` have the model's parameter values bound;
+    ``parametric`` holds the same Functions with the parameter vector ``p`` as last input
+    (its names in ``parameter_names``), for code that changes parameters without rebuilding.
+    """
 
     nq: int
     ntau: int
@@ -30,7 +35,11 @@ class Dynamics:
     implicit: ca.Function  # (q, qd, qdd, tau) -> M qdd - rhs
     energy: ca.Function  # (q, qd) -> (T, V, strain, gravity)
     stiffness: ca.Function  # q -> d2V/dq2 (gravity and strain)
+    potential_gradient: ca.Function  # q -> dV/dq
     flexible_index: list
+    parametric: dict  # name -> Function with the extra input p
+    parameter_names: list
+    parameter_values: np.ndarray
     symbols: dict  # the SX symbols and expressions, for those who build on them
 
 
@@ -41,6 +50,8 @@ def derive(chain):
     qd = ca.SX.sym("qd", nq)
     qdd = ca.SX.sym("qdd", nq)
     tau = ca.SX.sym("tau", nj)
+    p = chain.params.vector
+    values = chain.params.value_vector()
     en = build_energies(chain, q, qd)
     T, V = en.kinetic, en.potential
     dT_dqd = ca.gradient(T, qd)
@@ -55,7 +66,7 @@ def derive(chain):
     if fi:
         qf = ca.vertcat(*[q[i] for i in fi])
         Kf = ca.hessian(en.strain, qf)[0]
-        beta = ca.DM(en.damping_ratio)
+        beta = ca.vertcat(*en.damping_ratio)
         qdf = ca.vertcat(*[qd[i] for i in fi])
         damp = -(beta * (Kf @ qdf))
         for k, i in enumerate(fi):
@@ -63,19 +74,29 @@ def derive(chain):
     rhs = Q - h - dV
     acc = ca.solve(M, rhs)
     x = ca.vertcat(q, qd)
-    names_q = dict(q=q, qd=qd, tau=tau)
+    specs = {
+        "mass_matrix": ([q], [M], ["q"], ["M"]),
+        "bias": ([q, qd, tau], [rhs], ["q", "qd", "tau"], ["rhs"]),
+        "explicit": ([q, qd, tau], [acc], ["q", "qd", "tau"], ["qdd"]),
+        "ode": ([x, tau], [ca.vertcat(qd, acc)], ["x", "tau"], ["xdot"]),
+        "implicit": ([q, qd, qdd, tau], [M @ qdd - rhs], ["q", "qd", "qdd", "tau"], ["residual"]),
+        "energy": ([q, qd], [T, V, en.strain, en.potential - en.strain], ["q", "qd"],
+                   ["T", "V", "strain", "gravity"]),
+        "stiffness": ([q], [ca.hessian(V, q)[0]], ["q"], ["K"]),
+        "potential_gradient": ([q], [dV], ["q"], ["dV"]),
+    }
+    parametric, bound = {}, {}
+    for name, (ins, outs, names_in, names_out) in specs.items():
+        parametric[name] = ca.Function(name, ins + [p], outs, names_in + ["p"], names_out)
+        fixed = [ca.substitute(o, p, ca.DM(values)) for o in outs]
+        bound[name] = ca.Function(name, ins, fixed, names_in, names_out)
     return Dynamics(
         nq=nq,
         ntau=nj,
-        mass_matrix=ca.Function("mass_matrix", [q], [M], ["q"], ["M"]),
-        bias=ca.Function("bias", [q, qd, tau], [rhs], ["q", "qd", "tau"], ["rhs"]),
-        explicit=ca.Function("accelerations", [q, qd, tau], [acc], ["q", "qd", "tau"], ["qdd"]),
-        ode=ca.Function("ode", [x, tau], [ca.vertcat(qd, acc)], ["x", "tau"], ["xdot"]),
-        implicit=ca.Function("implicit", [q, qd, qdd, tau], [M @ qdd - rhs],
-                             ["q", "qd", "qdd", "tau"], ["residual"]),
-        energy=ca.Function("energy", [q, qd], [T, V, en.strain, en.potential - en.strain],
-                           ["q", "qd"], ["T", "V", "strain", "gravity"]),
-        stiffness=ca.Function("stiffness", [q], [ca.hessian(V, q)[0]], ["q"], ["K"]),
         flexible_index=list(fi),
-        symbols=dict(names_q, qdd=qdd, T=T, V=V, M=M, rhs=rhs, qdd_expr=acc),
+        parametric=parametric,
+        parameter_names=list(chain.params.names),
+        parameter_values=values,
+        symbols=dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, rhs=rhs, qdd_expr=acc),
+        **bound,
     )

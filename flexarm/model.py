@@ -153,8 +153,7 @@ class Model:
         fi = self.flexible_index
         if not fi:
             return q
-        grad = ca.Function("dV", [self.dynamics.symbols["q"]],
-                           [ca.gradient(self.dynamics.symbols["V"], self.dynamics.symbols["q"])])
+        grad = self.dynamics.potential_gradient
         for _ in range(max_iter):
             g = np.array(grad(q)).ravel()[fi]
             K = np.array(self.dynamics.stiffness(q))[np.ix_(fi, fi)]
@@ -186,28 +185,36 @@ class Model:
         """Effective parameter values (SI units), as read from the file after overrides."""
         return _effective_parameters(self.chain)
 
+    @property
+    def parameter_vector(self):
+        """(names, values) of the symbolic parameters p of ``dynamics.parametric``."""
+        return list(self.chain.params.names), self.chain.params.value_vector()
+
 
 def _effective_parameters(chain):
-    out = {"name": chain.name, "gravity_m_s2": chain.gravity, "coordinates": chain.coordinates}
-    for j in chain.joints:
-        out[f"joint.{j.name}"] = dict(
-            type=j.type, convention=j.convention, alpha_rad=j.alpha, a_m=j.a, d_m=j.d,
-            theta_offset_rad=j.theta_offset, damping=j.damping, drive_inertia=j.drive_inertia,
-        )
-    for link in chain.links:
+    """Effective values with units in the names, from the validated model file."""
+    spec = chain.spec
+    j = spec["joints"]
+    out = {"name": chain.name, "gravity_m_s2": spec["gravity"], "coordinates": chain.coordinates}
+    for i, name in enumerate(j["names"]):
+        out[f"joint.{name}"] = dict(
+            type=j["types"][i], convention=j["convention"][i], alpha_deg=j["alpha_deg"][i],
+            a_m=j["a"][i], d_m=j["d"][i], theta_offset_deg=j["theta_offset_deg"][i],
+            damping_SI=j["damping"][i], drive_inertia_SI=j["drive_inertia"][i])
+    for link, ls in zip(chain.links, spec["links"]):
         if link.flexible:
             out[link.name] = dict(
-                length_m=link.length, diameter_m=link.diameter, E_Pa=link.E, G_Pa=link.G,
-                density_kg_m3=link.density, structural_damping_s=link.structural_damping,
-                mass_kg=link.density * link.area * link.length, quadrature=link.quadrature,
+                length_m=ls["length"], diameter_m=ls["diameter"], E_Pa=ls["E"], G_Pa=ls["G"],
+                density_kg_m3=ls["density"], structural_damping_s=ls["structural_damping"],
+                mass_kg=ls["density"] * link.area * ls["length"], quadrature=ls["quadrature"],
+                theory=ls["theory"], rotation=ls["rotation"],
                 segments=[dict(part=s.part, flexible=s.flexible, coordinates=s.coordinate_names())
                           for s in link.segments],
             )
         else:
-            out[link.name] = dict(mass_kg=link.mass, com_m=list(link.com),
-                                  inertia_kg_m2=list(link.inertia), length_m=link.length)
-    for b in chain.bodies:
-        out[b.name] = dict(link=chain.links[b.link].name, at=b.at, mass_kg=b.mass,
-                           offset_m=list(b.offset),
-                           inertia_kg_m2=None if b.inertia is None else list(b.inertia))
+            out[link.name] = dict(mass_kg=ls["mass"], com_m=list(ls["com"]),
+                                  inertia_kg_m2=list(ls["inertia"]), length_m=ls["length"])
+    for name, b in spec["bodies"].items():
+        out[name] = dict(link=b["attach"], at=b["at"], mass_kg=b["mass"], offset_m=list(b["offset"]),
+                         inertia_kg_m2=None if b["inertia"] is None else list(b["inertia"]))
     return out
