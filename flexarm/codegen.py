@@ -18,11 +18,12 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compile_function", "cache_dir", "compiler"]
+__all__ = ["compile_function", "cache_dir", "compiler", "last_library"]
 
 FLAGS = ["-O1", "-fPIC", "-shared"]
 _SCHEME = 2  # bump when the generated code changes for the same Function
 _warned = set()
+_libraries = {}  # Function name -> the library it was last loaded from
 
 
 def _say(key, message):
@@ -84,6 +85,7 @@ def compile_function(fun, with_jacobian=False, stats=None):
     lib = cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
     if lib.exists():
         stats.update(cached=True, compiled=True)
+        _libraries[name] = str(lib)
         return ca.external(name, str(lib))
     lib.parent.mkdir(parents=True, exist_ok=True)
     _say(f"compile-{lib.name}", f"compiling {name} to C once (cached in {lib.parent}).")
@@ -108,4 +110,10 @@ def compile_function(fun, with_jacobian=False, stats=None):
         shutil.copyfile(out, tmp_lib)
         os.replace(tmp_lib, lib)
     stats.update(compile_s=time.perf_counter() - start, compiled=True)
+    _libraries[name] = str(lib)
     return ca.external(name, str(lib))
+
+
+def last_library(name):
+    """Path of the compiled library a Function of this name was loaded from."""
+    return _libraries[name]

@@ -1,0 +1,102 @@
+"""Linearisation of the equations of motion into python-control state-space models.
+
+Jacobians come from CasADi's automatic differentiation of the model's SX expressions, never
+from finite differences.
+"""
+
+import casadi as ca
+import control
+import numpy as np
+
+from .errors import StateError
+
+__all__ = ["linearize", "static_input", "reduced_dynamics"]
+
+
+def _bound(model, expr):
+    s = model.dynamics.symbols
+    return ca.substitute(expr, s["p"], ca.DM(model.dynamics.parameter_values))
+
+
+def reduced_dynamics(model, rigid):
+    """CasADi Function (x, tau) -> xdot of the full model or of its rigid sub-model.
+
+    The rigid sub-model has the modal coordinates, their rates and accelerations held at
+    zero: M_jj(q_j, 0) qdd_j = rhs_j(q_j, 0, 0, tau) (the joint rows), the paper's model for
+    the controller design.
+    """
+    cache = model.__dict__.setdefault("_reduced_cache", {})
+    if rigid in cache:
+        return cache[rigid]
+    s = model.dynamics.symbols
+    q, qd, tau = s["q"], s["qd"], s["tau"]
+    M, rhs = _bound(model, s["M"]), _bound(model, s["rhs"])
+    if rigid:
+        nj = model.ntau
+        fi = model.flexible_index
+        zeros = ca.DM.zeros(len(fi))
+        qf = ca.vertcat(*[q[i] for i in fi])
+        qdf = ca.vertcat(*[qd[i] for i in fi])
+        M = ca.substitute(M[:nj, :nj], ca.vertcat(qf, qdf), ca.vertcat(zeros, zeros))
+        rhs = ca.substitute(rhs[:nj], ca.vertcat(qf, qdf), ca.vertcat(zeros, zeros))
+        qj, qdj = q[:nj], qd[:nj]
+        x = ca.vertcat(qj, qdj)
+        xdot = ca.vertcat(qdj, ca.solve(M, rhs))
+    else:
+        x = ca.vertcat(q, qd)
+        xdot = ca.vertcat(qd, ca.solve(M, rhs))
+    f = ca.Function("rigid_ode" if rigid else "flexible_ode", [x, tau], [xdot], ["x", "tau"],
+                    ["xdot"])
+    jac = ca.Function("lin", [x, tau], [xdot, ca.jacobian(xdot, x), ca.jacobian(xdot, tau)],
+                      ["x", "tau"], ["xdot", "A", "B"])
+    cache[rigid] = (f, jac)
+    return cache[rigid]
+
+
+def static_input(model, q):
+    """Joint torques/forces that hold the joints of q at rest: the joint rows of dV/dq."""
+    q = model.check_q(q)
+    return np.array(model.dynamics.potential_gradient(q)).ravel()[: model.ntau]
+
+
+def linearize(model, q, qd=None, tau=None, rigid=False):
+    """Linearise the model about (q, qd, tau) into a python-control ``StateSpace``.
+
+    Parameters
+    ----------
+    model : flexarm.Model
+    q : array_like
+        Configuration (all coordinates; with ``rigid`` the modal ones are ignored).
+    qd : array_like, optional
+        Rates (default zero).
+    tau : array_like, optional
+        Joint inputs; by default the static input that holds the joints of q
+        (:func:`static_input`). For a true equilibrium of the flexible model pass
+        ``model.static_equilibrium(q)`` as q.
+    rigid : bool
+        Remove the flexible coordinates (the paper's rigid sub-model).
+
+    Returns
+    -------
+    control.StateSpace
+        States ``[q..., qd...]`` named after the coordinates (rates with a ``_dot`` suffix),
+        inputs ``tau_<joint>``, outputs equal to the states. The operating point is in
+        ``sys.operating_point`` as a dict (x, u, xdot).
+    """
+    q = model.check_q(q)
+    qd = np.zeros(model.nq) if qd is None else model._vector(qd, model.nq, "qd")
+    tau = static_input(model, q) if tau is None else model._vector(tau, model.ntau, "tau")
+    _, jac = reduced_dynamics(model, rigid)
+    names = model.coordinates[: model.ntau] if rigid else model.coordinates
+    n = len(names)
+    x = np.concatenate([q[:n], qd[:n]])
+    xdot, A, B = (np.array(v) for v in jac(x, tau))
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        raise StateError("the linearisation is not finite at this state.")
+    states = names + [f"{c}_dot" for c in names]
+    inputs = [f"tau_{j}" for j in model.joint_names]
+    sys = control.ss(A, B, np.eye(2 * n), np.zeros((2 * n, model.ntau)),
+                     states=states, inputs=inputs, outputs=states,
+                     name=f"{model.name}_{'rigid' if rigid else 'flexible'}")
+    sys.operating_point = {"x": x, "u": tau, "xdot": xdot.ravel()}
+    return sys
