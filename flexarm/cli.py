@@ -104,6 +104,45 @@ def cmd_demo(args):
     return 0
 
 
+def _finite_list(values, what):
+    arr = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise FlexarmError(f"{what} has a non-finite value.")
+    return arr.tolist()
+
+
+def cmd_ptp(args):
+    from .io import ensure_dir
+    from .plots import animate_arm, plot_joints_and_inputs, plot_tip_histories
+    from .ptp import run_ptp
+
+    overrides = _overrides(args)
+    if args.offset is not None:
+        overrides["payload.offset"] = _finite_list(args.offset, "--offset")
+    if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
+        raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
+    out = ensure_dir(args.out)
+    model, ctrl, res = run_ptp(args.model, args.controller, overrides, args.tf, args.integrator)
+    res.save(out / "ptp.npz", csv_too=args.csv)
+    label = "offset payload" if any(model.parameters.get("payload", {}).get("offset_m", [0])) \
+        else "payload at its mass centre"
+    plot_tip_histories({label: res}, out / "tip.png", title=f"{model.name}: tip deformation")
+    plot_joints_and_inputs({label: res}, out / "joints.png")
+    if not args.no_animation:
+        animate_arm(model, res, out / "arm.gif")
+    summary = res.summary()
+    keys = ("status", "message", "wall_s", "final_q", "max_r", "peak_tip", "final_tip", "rms_tip")
+    if args.json:
+        _print_json({k: summary[k] for k in keys if k in summary} | {"out": str(out)})
+    else:
+        print(f"{model.name}: {res.status} ({res.message}); simulated in {res.wall_s:.3f} s "
+              f"({res.stats['nsteps']} steps); results in {out}")
+        for k in ("peak_tip", "final_tip", "rms_tip"):
+            v = summary[k]
+            print(f"  {k}: u = {v['u']:.4e} m, v = {v['v']:.4e} m, phi = {v['phi']:.4e} rad")
+    return 0 if res.status == "ok" else 1
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="flexarm",
@@ -122,6 +161,19 @@ def build_parser():
     p.add_argument("--q", type=float, nargs="+", metavar="Q", help="configuration (as for fk)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_modes)
+    p = sub.add_parser("ptp", help="LQI point-to-point manoeuvre of the full nonlinear model")
+    _add_model_args(p)
+    p.add_argument("--controller", default="lqi_paper",
+                   help="controller TOML path or bundled name (default: lqi_paper)")
+    p.add_argument("--offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="payload mass centre in frame {4}, m (sets payload.offset)")
+    p.add_argument("--tf", type=float, help="final time, s (default: the controller file's)")
+    p.add_argument("--integrator", choices=("cvodes", "idas"), default="cvodes")
+    p.add_argument("--out", default="results/ptp", help="output folder (default: results/ptp)")
+    p.add_argument("--csv", action="store_true", help="also write the histories as CSV")
+    p.add_argument("--no-animation", action="store_true", help="skip the GIF")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_ptp)
     p = sub.add_parser("demo", help="draw the arm's flexible and rigid shapes (PNG)")
     _add_model_args(p)
     p.add_argument("--out", default="results", help="output folder (default: results)")

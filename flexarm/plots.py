@@ -43,3 +43,106 @@ def plot_arm_shapes(model, q, path, title=None):
         fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     return path
+
+
+_TIP_LABELS = {
+    "v": ("in-plane v3 at the end effector", "mm", 1e3),
+    "u": ("out-of-plane u3 at the end effector", "mm", 1e3),
+    "phi": ("torsion phi at the end effector", "mrad", 1e3),
+}
+
+
+def plot_tip_histories(results, path, title="Tip deformation"):
+    """Tip v, u, phi against time (the paper's Figs. 7-12), the cases overlaid on equal axes.
+
+    ``results`` maps a label to a SimulationResult.
+    """
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    for k, (field, (label, unit, scale)) in enumerate(_TIP_LABELS.items()):
+        ax = axes[k]
+        for i, (name, res) in enumerate(results.items()):
+            ax.plot(res.t, scale * res.tip[field], color=f"C{i}", lw=1.0, label=name)
+        ax.set_ylabel(f"{field} [{unit}]")
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    return path
+
+
+def plot_joints_and_inputs(results, path, joint_names=("theta1", "theta2", "r")):
+    """Joint trajectories and inputs of each case."""
+    nj = next(iter(results.values())).tau.shape[1]
+    fig, axes = plt.subplots(nj, 2, figsize=(10, 2.6 * nj), sharex=True, squeeze=False)
+    for i, (name, res) in enumerate(results.items()):
+        for j in range(nj):
+            jn = res.coordinates[j] if res.coordinates else joint_names[j]
+            is_angle = jn not in res.metadata.get("prismatic", [])
+            scale, unit = (180 / np.pi, "deg") if is_angle else (1.0, "m")
+            axes[j, 0].plot(res.t, scale * res.q[:, j], color=f"C{i}", lw=1.0, label=name)
+            axes[j, 0].set_ylabel(f"{jn} [{unit}]")
+            axes[j, 1].plot(res.t, res.tau[:, j], color=f"C{i}", lw=1.0, label=name)
+            axes[j, 1].set_ylabel(f"input {j + 1} [{'N m' if is_angle else 'N'}]")
+    for ax in axes.ravel():
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    axes[0, 0].set_title("joint trajectories", fontsize=9)
+    axes[0, 1].set_title("inputs", fontsize=9)
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    fig.tight_layout()
+    _save(fig, path)
+    return path
+
+
+def animate_arm(model, result, path, frames=60, magnify=None, fps=15):
+    """GIF of the arm during a manoeuvre, the deformation magnified (and said so)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    f = centerline_function(model.chain)
+    fi = model.flexible_index
+    peak = max(np.max(np.abs(result.q[:, fi])) if fi else 0.0, 1e-12)
+    if magnify is None:
+        magnify = float(10 ** np.floor(np.log10(0.05 / peak))) if peak < 0.05 else 1.0
+    idx = np.linspace(0, result.t.size - 1, frames).astype(int)
+    pts = []
+    for k in idx:
+        q = result.q[k].copy()
+        q[fi] *= magnify
+        pts.append(np.array(f(q)))
+    allp = np.hstack(pts)
+    centre = allp.mean(axis=1)
+    half = max(np.ptp(allp, axis=1).max() / 2, 0.1)
+    fig = plt.figure(figsize=(6, 5.5))
+    ax = fig.add_subplot(projection="3d")
+    (line,) = ax.plot([], [], [], "C0-", lw=2.5)
+    (ghost,) = ax.plot(*pts[-1], "k--", lw=0.8, alpha=0.5, label="final")
+    text = ax.text2D(0.02, 0.95, "", transform=ax.transAxes, fontsize=9)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_xlabel("x0 [m]")
+    ax.set_ylabel("y0 [m]")
+    ax.set_zlabel("z0 [m]")
+    ax.set_title(f"{model.name}: deformation x{magnify:g}", fontsize=10)
+
+    def draw(i):
+        line.set_data(pts[i][0], pts[i][1])
+        line.set_3d_properties(pts[i][2])
+        text.set_text(f"t = {result.t[idx[i]]:.2f} s   (deformation magnified x{magnify:g})")
+        return line, text
+
+    anim = FuncAnimation(fig, draw, frames=len(pts), blit=False)
+    with atomic_path(path) as tmp:
+        anim.save(tmp, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
+
+
+def _save(fig, path):
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
