@@ -53,9 +53,12 @@ def reduced_dynamics(model, rigid):
     return cache[rigid]
 
 
-def static_input(model, q):
-    """Joint torques/forces that hold the joints of q at rest: the joint rows of dV/dq."""
-    q = model.check_q(q)
+def static_input(model, q, rigid=False):
+    """Joint torques/forces that hold the joints of q at rest: the joint rows of dV/dq
+    (with the modal coordinates at zero for the rigid sub-model)."""
+    q = model.check_q(q).copy()
+    if rigid:
+        q[model.flexible_index] = 0.0
     return np.array(model.dynamics.potential_gradient(q)).ravel()[: model.ntau]
 
 
@@ -85,7 +88,7 @@ def linearize(model, q, qd=None, tau=None, rigid=False):
     """
     q = model.check_q(q)
     qd = np.zeros(model.nq) if qd is None else model._vector(qd, model.nq, "qd")
-    tau = static_input(model, q) if tau is None else model._vector(tau, model.ntau, "tau")
+    tau = static_input(model, q, rigid) if tau is None else model._vector(tau, model.ntau, "tau")
     _, jac = reduced_dynamics(model, rigid)
     names = model.coordinates[: model.ntau] if rigid else model.coordinates
     n = len(names)

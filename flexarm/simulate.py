@@ -260,6 +260,9 @@ def simulate(model, controller, q0, tf, dt, integrator="cvodes", rtol=1e-6, atol
     while k < times.size - 1:
         k_end = min(k + steps_per_chunk, times.size - 1)
         grid = list(times[k + 1:k_end + 1] - times[k])
+        if alg_guess is not None:  # IDAS: consistent derivatives [qd; qdd; e] at the start
+            opts["init_xdot"] = list(np.concatenate(
+                [state[n:2 * n], alg_guess, state[:nj] - controller.target_q[:nj]]))
         F = ca.integrator("closed_loop", integrator, dae, 0.0, grid, opts)
         try:
             args = {"x0": state}
@@ -353,6 +356,9 @@ def _locate_crossing(dae, integrator, opts, start, t0, dt, stroke, alg_guess):
     with the state at the boundary's inside (never past it by more than 1e-6 s of motion)."""
     lo, hi = 0.0, dt
     last_inside = start
+    opts = {k: v for k, v in opts.items() if k != "init_xdot"}
+    if alg_guess is not None:
+        opts["calc_ic"] = True
     while hi - lo > 1e-6:
         mid = 0.5 * (lo + hi)
         F = ca.integrator("crossing", integrator, dae, 0.0, mid, opts)
