@@ -51,6 +51,7 @@ class Parameters:
         self.names, self.values, self.symbols = [], [], []
 
     def add(self, name, value):
+        """A new symbolic parameter ``name`` (a dotted model-file key) with its value."""
         symbol = ca.SX.sym(name.replace(".", "_"))
         self.names.append(name)
         self.values.append(float(value))
@@ -326,6 +327,29 @@ class Chain:
             offset += seg.n
             link.segments.append(seg)
         return link, offset
+
+    def structure_key(self):
+        """The model file's content with the parameter values blanked: two chains with the
+        same key have the same equations of motion up to the values of p."""
+        import json
+
+        spec = json.loads(json.dumps(self.spec))
+        links = {f"link{i + 1}": link for i, link in enumerate(spec["links"])}
+        for name in self.params.names:
+            parts = name.split(".")
+            if parts[0] == "gravity":
+                spec["gravity"] = None
+                continue
+            table = (spec["joints"] if parts[0] == "joints" else links.get(parts[0])
+                     or spec["bodies"][parts[0]])
+            if len(parts) == 2:
+                table[parts[1]] = None
+            else:
+                index = "xyz".index(parts[2]) if parts[2] in "xyz" else int(parts[2])
+                table[parts[1]][index] = None
+        spec.pop("name", None)
+        spec.pop("description", None)
+        return json.dumps(spec, sort_keys=True)
 
     # ------------------------------------------------------------------ kinematics
     @property

@@ -14,44 +14,76 @@ import numpy as np
 
 from .energies import build_energies
 
-__all__ = ["Dynamics", "derive"]
+__all__ = ["Derived", "Dynamics", "derive"]
 
 
-@dataclass
-class Dynamics:
-    """CasADi Functions of the equations of motion, with named inputs and outputs.
+class Derived:
+    """The equations of motion with the physical parameters p symbolic: one per model
+    structure, shared by every parameter value (sweeps build nothing again).
 
-    The attributes ``mass_matrix`` ... ``stiffness`` have the model's parameter values bound;
-    ``parametric`` holds the same Functions with the parameter vector ``p`` as last input
-    (its names in ``parameter_names``), for code that changes parameters without rebuilding.
+    Attributes
+    ----------
+    parametric : dict of casadi.Function
+        ``mass_matrix`` (q, p), ``bias`` (q, qd, tau, p), ``explicit`` (q, qd, tau, p),
+        ``ode`` (x, tau, p), ``implicit`` (q, qd, qdd, tau, p), ``energy`` (q, qd, p),
+        ``stiffness`` (q, p), ``potential_gradient`` (q, p).
+    symbols : dict
+        The SX symbols (q, qd, qdd, tau, p) and expressions (T, V, M, rhs, qdd_expr).
+    cache : dict
+        Per-structure products (compiled code, reduced models) that later modules memoise.
     """
 
-    nq: int
-    ntau: int
-    mass_matrix: ca.Function  # q -> M
-    bias: ca.Function  # (q, qd, tau) -> rhs = Q - h - dV/dq
-    explicit: ca.Function  # (q, qd, tau) -> qdd
-    ode: ca.Function  # (x, tau) -> xdot, x = [q; qd]
-    implicit: ca.Function  # (q, qd, qdd, tau) -> M qdd - rhs
-    energy: ca.Function  # (q, qd) -> (T, V, strain, gravity)
-    stiffness: ca.Function  # q -> d2V/dq2 (gravity and strain)
-    potential_gradient: ca.Function  # q -> dV/dq
-    flexible_index: list
-    parametric: dict  # name -> Function with the extra input p
-    parameter_names: list
-    parameter_values: np.ndarray
-    symbols: dict  # the SX symbols and expressions, for those who build on them
+    def __init__(self, nq, ntau, parametric, specs, symbols, flexible_index, parameter_names):
+        self.nq, self.ntau = nq, ntau
+        self.parametric = parametric
+        self.specs = specs
+        self.symbols = symbols
+        self.flexible_index = flexible_index
+        self.parameter_names = parameter_names
+        self.cache = {}
+
+
+class Dynamics:
+    """The model's equations of motion with its parameter values bound.
+
+    The attributes ``mass_matrix``, ``bias``, ``explicit``, ``ode``, ``implicit``, ``energy``,
+    ``stiffness`` and ``potential_gradient`` are CasADi Functions without the input p (built
+    on first use); ``parametric`` holds them with p as the last input, its names in
+    ``parameter_names``.
+    """
+
+    def __init__(self, derived, values):
+        self.derived = derived
+        self.parameter_values = np.asarray(values, dtype=float)
+        self._bound = {}
+
+    def __getattr__(self, name):
+        derived = self.__dict__.get("derived")
+        if derived is None or name.startswith("__"):
+            raise AttributeError(name)
+        if name in derived.parametric:
+            bound = self.__dict__["_bound"]
+            if name not in bound:
+                ins, outs, names_in, names_out = derived.specs[name]
+                p = derived.symbols["p"]
+                values = ca.DM(self.parameter_values)
+                bound[name] = ca.Function(name, ins, [ca.substitute(o, p, values) for o in outs],
+                                          names_in, names_out)
+            return bound[name]
+        if name in ("parametric", "symbols", "flexible_index", "parameter_names", "nq", "ntau",
+                    "cache"):
+            return getattr(derived, name)
+        raise AttributeError(name)
 
 
 def derive(chain):
-    """Derive the equations of motion of a chain."""
+    """Derive the equations of motion of a chain (parameters symbolic)."""
     nq, nj = chain.nq, chain.njoints
     q = ca.SX.sym("q", nq)
     qd = ca.SX.sym("qd", nq)
     qdd = ca.SX.sym("qdd", nq)
     tau = ca.SX.sym("tau", nj)
     p = chain.params.vector
-    values = chain.params.value_vector()
     en = build_energies(chain, q, qd)
     T, V = en.kinetic, en.potential
     dT_dqd = ca.gradient(T, qd)
@@ -85,18 +117,7 @@ def derive(chain):
         "stiffness": ([q], [ca.hessian(V, q)[0]], ["q"], ["K"]),
         "potential_gradient": ([q], [dV], ["q"], ["dV"]),
     }
-    parametric, bound = {}, {}
-    for name, (ins, outs, names_in, names_out) in specs.items():
-        parametric[name] = ca.Function(name, ins + [p], outs, names_in + ["p"], names_out)
-        fixed = [ca.substitute(o, p, ca.DM(values)) for o in outs]
-        bound[name] = ca.Function(name, ins, fixed, names_in, names_out)
-    return Dynamics(
-        nq=nq,
-        ntau=nj,
-        flexible_index=list(fi),
-        parametric=parametric,
-        parameter_names=list(chain.params.names),
-        parameter_values=values,
-        symbols=dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, rhs=rhs, qdd_expr=acc),
-        **bound,
-    )
+    parametric = {name: ca.Function(name, ins + [p], outs, names_in + ["p"], names_out)
+                  for name, (ins, outs, names_in, names_out) in specs.items()}
+    symbols = dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, rhs=rhs, qdd_expr=acc)
+    return Derived(nq, nj, parametric, specs, symbols, list(fi), list(chain.params.names))

@@ -13,44 +13,39 @@ from .errors import StateError
 __all__ = ["linearize", "static_input", "reduced_dynamics"]
 
 
-def _bound(model, expr):
-    s = model.dynamics.symbols
-    return ca.substitute(expr, s["p"], ca.DM(model.dynamics.parameter_values))
-
-
 def reduced_dynamics(model, rigid):
-    """CasADi Function (x, tau) -> xdot of the full model or of its rigid sub-model.
+    """CasADi Functions of the full model or of its rigid sub-model, parameters bound.
 
     The rigid sub-model has the modal coordinates, their rates and accelerations held at
     zero: M_jj(q_j, 0) qdd_j = rhs_j(q_j, 0, 0, tau) (the joint rows), the paper's model for
-    the controller design.
+    the controller design. Returns (f, lin): f(x, tau) -> xdot and lin(x, tau) -> (xdot, A, B).
     """
-    cache = model.__dict__.setdefault("_reduced_cache", {})
-    if rigid in cache:
-        return cache[rigid]
-    s = model.dynamics.symbols
-    q, qd, tau = s["q"], s["qd"], s["tau"]
-    M, rhs = _bound(model, s["M"]), _bound(model, s["rhs"])
-    if rigid:
-        nj = model.ntau
-        fi = model.flexible_index
-        zeros = ca.DM.zeros(len(fi))
-        qf = ca.vertcat(*[q[i] for i in fi])
-        qdf = ca.vertcat(*[qd[i] for i in fi])
-        M = ca.substitute(M[:nj, :nj], ca.vertcat(qf, qdf), ca.vertcat(zeros, zeros))
-        rhs = ca.substitute(rhs[:nj], ca.vertcat(qf, qdf), ca.vertcat(zeros, zeros))
-        qj, qdj = q[:nj], qd[:nj]
-        x = ca.vertcat(qj, qdj)
-        xdot = ca.vertcat(qdj, ca.solve(M, rhs))
-    else:
-        x = ca.vertcat(q, qd)
-        xdot = ca.vertcat(qd, ca.solve(M, rhs))
-    f = ca.Function("rigid_ode" if rigid else "flexible_ode", [x, tau], [xdot], ["x", "tau"],
-                    ["xdot"])
-    jac = ca.Function("lin", [x, tau], [xdot, ca.jacobian(xdot, x), ca.jacobian(xdot, tau)],
-                      ["x", "tau"], ["xdot", "A", "B"])
-    cache[rigid] = (f, jac)
-    return cache[rigid]
+    key = ("reduced", rigid)
+    cache = model.dynamics.cache
+    if key not in cache:
+        s = model.dynamics.symbols
+        q, qd, tau, p = s["q"], s["qd"], s["tau"], s["p"]
+        M, rhs = s["M"], s["rhs"]
+        if rigid:
+            nj = model.ntau
+            fi = model.flexible_index
+            zeros = ca.DM.zeros(2 * len(fi))
+            modal = ca.vertcat(*[q[i] for i in fi], *[qd[i] for i in fi])
+            M = ca.substitute(M[:nj, :nj], modal, zeros)
+            rhs = ca.substitute(rhs[:nj], modal, zeros)
+            x = ca.vertcat(q[:nj], qd[:nj])
+            xdot = ca.vertcat(qd[:nj], ca.solve(M, rhs))
+        else:
+            x = ca.vertcat(q, qd)
+            xdot = ca.vertcat(qd, ca.solve(M, rhs))
+        f = ca.Function("rigid_ode" if rigid else "flexible_ode", [x, tau, p], [xdot],
+                        ["x", "tau", "p"], ["xdot"])
+        lin = ca.Function("lin", [x, tau, p], [xdot, ca.jacobian(xdot, x), ca.jacobian(xdot, tau)],
+                          ["x", "tau", "p"], ["xdot", "A", "B"])
+        cache[key] = (f, lin)
+    f, lin = cache[key]
+    values = model.dynamics.parameter_values
+    return (lambda x, tau: f(x, tau, values)), (lambda x, tau: lin(x, tau, values))
 
 
 def static_input(model, q, rigid=False):

@@ -9,7 +9,7 @@ from scipy.linalg import eigh
 
 from .chain import Chain
 from .errors import StateError
-from .lagrange import derive
+from .lagrange import Dynamics, derive
 from .spec import read_model_file
 
 __all__ = ["Model", "load_model"]
@@ -36,7 +36,8 @@ def load_model(spec, overrides=None):
         For an unknown, missing or ill-typed key or a bad value (a ``ValueError``).
     """
     raw, clean, path = read_model_file(spec, overrides)
-    return Model(Chain(clean, str(path)), raw=raw, path=path, overrides=dict(overrides or {}))
+    return Model(Chain(clean, str(path)), raw=raw, path=path, overrides=dict(overrides or {}),
+                 spec=spec)
 
 
 class Model:
@@ -53,8 +54,10 @@ class Model:
         ``energy``...).
     """
 
-    def __init__(self, chain, raw=None, path=None, overrides=None):
+    def __init__(self, chain, raw=None, path=None, overrides=None, spec=None, derived=None):
         self.chain = chain
+        self.spec = spec if spec is not None else path
+        self._derived = derived
         self.raw = raw or {}
         self.path = path
         self.overrides = overrides or {}
@@ -70,7 +73,24 @@ class Model:
 
     @cached_property
     def dynamics(self):
-        return derive(self.chain)
+        if self._derived is None:
+            self._derived = derive(self.chain)
+        return Dynamics(self._derived, self.chain.params.value_vector())
+
+    def with_overrides(self, overrides):
+        """The same model file with more overrides. When only parameter values change (masses,
+        offsets, moduli, damping, gravity), the derived equations (and any compiled code) are
+        shared, so the new model costs no derivation."""
+        merged = dict(self.overrides)
+        merged.update(overrides or {})
+        raw, clean, path = read_model_file(self.spec, merged)
+        chain = Chain(clean, str(path))
+        if chain.structure_key() == self.chain.structure_key():
+            self.dynamics  # derive once here, to share
+            shared = self._derived
+        else:
+            shared = None
+        return Model(chain, raw=raw, path=path, overrides=merged, spec=self.spec, derived=shared)
 
     # ------------------------------------------------------------------ checks
     def check_q(self, q, what="q"):

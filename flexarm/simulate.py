@@ -149,9 +149,10 @@ class SimulationResult:
 
 def _fast_functions(model, integrator):
     """The model's parametric ODE (or implicit residual), compiled when a compiler exists."""
-    cache = model.__dict__.setdefault("_fast_cache", {})
-    if integrator in cache:
-        return cache[integrator]
+    cache = model.dynamics.cache
+    key = ("fast", integrator)
+    if key in cache:
+        return cache[key]
     dyn = model.dynamics
     s = dyn.symbols
     if integrator == "cvodes":
@@ -171,8 +172,8 @@ def _fast_functions(model, integrator):
         # itself does by default); exact AD Jacobians stay available on model.dynamics
         compiled = ca.external(compiled.name(), compiled.name() and _library_of(compiled),
                                {"enable_fd": True, "fd_method": "forward"})
-    cache[integrator] = (compiled, stats)
-    return cache[integrator]
+    cache[key] = (compiled, stats)
+    return cache[key]
 
 
 def _library_of(ext):

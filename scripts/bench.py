@@ -1,0 +1,138 @@
+#!/usr/bin/env python3
+"""flexarm benchmarks: prints a table (medians of repeated runs, measured in one process).
+
+    python3 scripts/bench.py [--repeat 3] [--only model,ptp,sweep] [--compile-jacobian]
+
+Rows:
+- model: building the spherical arm (energies, Lagrange, Functions); the one-time C
+  compilation of its ODE (cold, in a fresh cache); evaluating M, the explicit right-hand side
+  and its Jacobian, each per evaluation amortised over a mapped Function of 1,000 states.
+- ptp: the paper's 5-s PTP (centred, offset) with CVODES and IDAS at rtol 1e-6, and undamped.
+"""
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import casadi as ca
+import numpy as np
+
+from flexarm import load_model
+from flexarm.codegen import compile_function
+from flexarm.ptp import build_ptp
+from flexarm.simulate import simulate
+
+ROWS = []
+
+
+def row(name, value, unit, note=""):
+    ROWS.append((name, value, unit, note))
+    print(f"  {name:<58} {value:>12.4g} {unit:<6} {note}", flush=True)
+
+
+def median_time(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def bench_model(repeat, compile_jacobian):
+    print("model (spherical_rrp, 9 coordinates)")
+    row("build model (load + energies + Lagrange + Functions)",
+        median_time(lambda: load_model("spherical_rrp").dynamics, repeat), "s")
+    model = load_model("spherical_rrp")
+    dyn = model.dynamics
+    n, N = model.nq, 1000
+    rng = np.random.default_rng(0)
+    X = np.zeros((2 * n, N))
+    X[0], X[1], X[2] = rng.uniform(-2, 2, N), rng.uniform(-1, 1, N), rng.uniform(0.1, 0.7, N)
+    X[3:n] = rng.uniform(-0.01, 0.01, (n - 3, N))
+    X[n:] = rng.uniform(-1, 1, (n, N))
+    U = rng.uniform(-10, 10, (3, N))
+    p = np.tile(dyn.parameter_values[:, None], (1, N))
+    x = ca.SX.sym("x", 2 * n)
+    u, ps = ca.SX.sym("u", 3), ca.SX.sym("p", dyn.parameter_values.size)
+    ode = ca.Function("bench_ode", [x, u, ps], [dyn.parametric["ode"](x, u, ps)], {"cse": True})
+    jac = ca.Function("bench_jac", [x, u, ps], [ca.jacobian(ode(x, u, ps), x)], {"cse": True})
+    mass = ca.Function("bench_M", [x[:n], ps], [dyn.parametric["mass_matrix"](x[:n], ps)], {"cse": True})
+    per = lambda f, *a: median_time(lambda: f.map(N)(*a), repeat) / N * 1e6  # noqa: E731
+    row("M(q), CasADi VM", per(mass, X[:n], p), "us", f"{mass.n_instructions()} instructions")
+    row("explicit RHS, CasADi VM", per(ode, X, U, p), "us", f"{ode.n_instructions()} instructions")
+    row("Jacobian of the RHS (AD), CasADi VM", per(jac, X, U, p), "us",
+        f"{jac.n_instructions()} instructions")
+    with tempfile.TemporaryDirectory() as cache:
+        os.environ["FLEXARM_CACHE"] = cache
+        stats = {}
+        t = time.perf_counter()
+        fast = compile_function(ode, stats=stats)
+        row("one-time C compilation of the RHS (cold cache)", time.perf_counter() - t, "s",
+            "paid once, cached on disk")
+        if stats["compiled"]:
+            row("explicit RHS, compiled C", per(fast, X, U, p), "us")
+            fd = ca.external(fast.name(), __import__("flexarm.codegen", fromlist=["x"]).last_library(
+                fast.name()), {"enable_fd": True, "fd_method": "forward"})
+            xs, us_ = ca.MX.sym("x", 2 * n), ca.MX.sym("u", 3)
+            ps_mx = ca.MX.sym("p", dyn.parameter_values.size)
+            jfd = ca.Function("jfd", [xs, us_, ps_mx], [ca.jacobian(fd(xs, us_, ps_mx), xs)])
+            row("Jacobian by forward differences of the compiled RHS", per(jfd, X, U, p), "us",
+                "what the integrators use")
+            if compile_jacobian:
+                t = time.perf_counter()
+                cj = compile_function(jac)
+                row("one-time C compilation of the AD Jacobian", time.perf_counter() - t, "s")
+                row("Jacobian of the RHS (AD), compiled C", per(cj, X, U, p), "us")
+        del os.environ["FLEXARM_CACHE"]
+
+
+def bench_ptp(repeat):
+    print("ptp (the paper's 5-s manoeuvre, rtol 1e-6, atol 1e-8; compilation excluded)")
+    cases = [("centred", {}), ("offset", {"payload.offset": [-0.0707, -0.0707, 0.0]})]
+    for label, ov in cases:
+        model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
+        for integ in ("cvodes", "idas"):
+            simulate(model, ctrl, spec["start"], 0.01, 0.002, integrator=integ)  # compile/warm
+            walls, steps = [], 0
+            for _ in range(repeat):
+                res = simulate(model, ctrl, spec["start"], spec["tf"], spec["dt"], integrator=integ)
+                walls.append(res.wall_s)
+                steps = res.stats["nsteps"]
+            row(f"PTP {label}, {integ.upper()}", statistics.median(walls), "s",
+                f"{steps} steps, status {res.status}")
+    model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
+    res = simulate(model, ctrl, spec["start"], spec["tf"], spec["dt"])
+    row("PTP centred, CVODES, link3.structural_damping = 0", res.wall_s, "s",
+        f"{res.stats['nsteps']} steps, status {res.status}")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--only", default="model,ptp,sweep")
+    parser.add_argument("--compile-jacobian", action="store_true",
+                        help="also compile the exact AD Jacobian (several minutes)")
+    args = parser.parse_args(argv)
+    only = set(args.only.split(","))
+    print(f"flexarm benchmarks on {os.cpu_count()} cores; medians of {args.repeat} runs")
+    if "model" in only:
+        bench_model(args.repeat, args.compile_jacobian)
+    if "ptp" in only:
+        bench_ptp(args.repeat)
+    if "sweep" in only:
+        try:
+            from bench_sweep import bench_sweep  # noqa: PLC0415
+        except ImportError:
+            bench_sweep = None
+        if bench_sweep is not None:
+            bench_sweep(row)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    sys.exit(main())
