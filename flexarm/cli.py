@@ -143,6 +143,44 @@ def cmd_ptp(args):
     return 0 if res.status == "ok" else 1
 
 
+def cmd_sweep(args):
+    from .sweep import cases_from_csv, grid_cases, parse_grid, sweep
+
+    if bool(args.grid) == bool(args.cases):
+        raise FlexarmError("give either --grid (one or more) or --cases FILE.csv.")
+    if args.grid:
+        grid = {}
+        for spec in args.grid:
+            key, values = parse_grid(spec)
+            if key in grid:
+                raise FlexarmError(f"--grid names {key} twice.")
+            grid[key] = values
+        cases = grid_cases(grid)
+    else:
+        cases = cases_from_csv(args.cases)
+    base = _overrides(args)
+    if base:
+        cases = [{**base, **c} for c in cases]
+    if args.workers is not None and args.workers < 1:
+        raise FlexarmError(f"--workers must be at least 1, got {args.workers}.")
+    if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
+        raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
+    executor = "dask" if (args.dask_scheduler or args.dask_local) else "process"
+    rows = sweep(args.model, args.controller, cases, args.out, workers=args.workers,
+                 executor=executor, scheduler=args.dask_scheduler, dask_local=args.dask_local,
+                 tf=args.tf, progress=not args.json)
+    failed = [r for r in rows if r["status"] != "ok"]
+    if args.json:
+        _print_json({"cases": len(rows), "failed": len(failed), "out": args.out,
+                     "summary": str(Path(args.out) / "summary.csv"),
+                     "rows": [{k: v for k, v in r.items()} for r in rows]})
+    else:
+        print(f"{len(rows)} cases, {len(failed)} not ok; summary in {Path(args.out) / 'summary.csv'}")
+        for r in failed:
+            print(f"  {r['case_id']} {r['overrides']}: {r['status']}: {r['message']}")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="flexarm",
@@ -174,6 +212,33 @@ def build_parser():
     p.add_argument("--no-animation", action="store_true", help="skip the GIF")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_ptp)
+    p = sub.add_parser(
+        "sweep", help="batch PTP runs over parameter values (local processes or Dask)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run the PTP task for many cases and compare them.\n\n"
+                    "Grid syntax: --grid KEY=VALUES, repeatable (Cartesian product). VALUES is a\n"
+                    "TOML list, e.g. [-0.0707,0] or [[0,0,0],[0.1,0,0]], or an inclusive range\n"
+                    "START:STOP:COUNT, e.g. -0.1:0.1:5. KEY is a model key (payload.mass) or a\n"
+                    "component of a 3-vector (payload.offset.x, .y, .z).\n"
+                    "Example: flexarm sweep --grid payload.offset.x=-0.1:0.1:5 "
+                    "--grid 'payload.offset.y=[-0.0707,0]'\n\n"
+                    "--cases FILE.csv: one column per key, one row per case (cells are TOML).\n"
+                    "Each case is written to OUT/cases/<id>.npz as it finishes; a re-run skips\n"
+                    "cases already there; OUT/summary.csv and the plots are written at the end.")
+    _add_model_args(p)
+    p.add_argument("--controller", default="lqi_paper")
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=VALUES")
+    p.add_argument("--cases", metavar="FILE.csv")
+    p.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    dask = p.add_mutually_exclusive_group()
+    dask.add_argument("--dask-scheduler", metavar="ADDRESS",
+                      help="run on a dask.distributed cluster (needs the dask extra)")
+    dask.add_argument("--dask-local", type=int, metavar="N",
+                      help="start a local Dask cluster of N workers for the run")
+    p.add_argument("--tf", type=float, help="final time, s (default: the controller file's)")
+    p.add_argument("--out", default="results/sweep")
+    p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
+    p.set_defaults(func=cmd_sweep)
     p = sub.add_parser("demo", help="draw the arm's flexible and rigid shapes (PNG)")
     _add_model_args(p)
     p.add_argument("--out", default="results", help="output folder (default: results)")

@@ -146,3 +146,83 @@ def _save(fig, path):
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def plot_sweep(rows, cases, out, cases_dir, overlay=4):
+    """Plots of a sweep: the summary quantities against a 1-D sweep's value, heat maps of the
+    final torsion and transverse deflection over a 2-D grid, and tip histories of some cases."""
+    from pathlib import Path
+
+    from .simulate import SimulationResult
+    from .sweep import _columns, _flat
+
+    out = Path(out)
+    cols = _columns(cases)
+    flats = [_flat(c) for c in cases]
+    varying = [c for c in cols if len({json_key(f.get(c)) for f in flats}) > 1
+               and all(isinstance(f.get(c), (int, float)) for f in flats)]
+    ok = [i for i, r in enumerate(rows) if r.get("status") == "ok"]
+    paths = []
+    if len(varying) == 1 and ok:
+        key = varying[0]
+        x = np.array([flats[i][key] for i in ok])
+        order = np.argsort(x)
+        fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+        for ax, kind in zip(axes, ("peak", "rms", "final")):
+            for f, (label, unit, scale) in _TIP_LABELS.items():
+                y = np.array([rows[i][f"{kind}_tip_{f}"] for i in ok]) * scale
+                ax.plot(x[order], y[order], "o-", label=f"{f} [{unit}]")
+            ax.set_ylabel(f"{kind} tip")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[-1].set_xlabel(key)
+        fig.suptitle(f"sweep over {key}")
+        fig.tight_layout()
+        _save(fig, out / "sweep_1d.png")
+        paths.append(out / "sweep_1d.png")
+    if len(varying) == 2 and ok:
+        kx, ky = varying
+        xs = sorted({flats[i][kx] for i in ok})
+        ys = sorted({flats[i][ky] for i in ok})
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+        for ax, (field, label, scale) in zip(axes, (("final_tip_phi", "final torsion phi [mrad]", 1e3),
+                                                    ("final_tip_v", "final in-plane v [mm]", 1e3))):
+            Z = np.full((len(ys), len(xs)), np.nan)
+            for i in ok:
+                Z[ys.index(flats[i][ky]), xs.index(flats[i][kx])] = rows[i][field] * scale
+            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="coolwarm",
+                           extent=[min(xs), max(xs), min(ys), max(ys)] if len(xs) > 1 and len(ys) > 1 else None)
+            fig.colorbar(im, ax=ax, label=label)
+            ax.set_xlabel(kx)
+            ax.set_ylabel(ky)
+            ax.set_title(label, fontsize=9)
+        fig.tight_layout()
+        _save(fig, out / "sweep_heatmaps.png")
+        paths.append(out / "sweep_heatmaps.png")
+    if ok:
+        finals = np.array([rows[i]["final_tip_phi"] for i in ok])
+        pick = sorted({ok[int(np.argmin(finals))], ok[int(np.argmax(finals))], ok[0], ok[-1]})[:overlay]
+        results = {}
+        for i in pick:
+            path = Path(cases_dir) / f"{rows[i]['case_id']}.npz"
+            if path.exists():
+                label = ", ".join(f"{k}={_short(v)}" for k, v in cases[i].items())
+                results[label] = SimulationResult.load(path)
+        if results:
+            plot_tip_histories(results, out / "sweep_overlay.png", title="Tip histories of selected cases")
+            paths.append(out / "sweep_overlay.png")
+    return paths
+
+
+def json_key(v):
+    import json
+
+    return json.dumps(v, sort_keys=True)
+
+
+def _short(v):
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return "[" + ",".join(_short(x) for x in v) + "]"
+    return str(v)
