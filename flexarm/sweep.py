@@ -167,20 +167,33 @@ def _summary_row(res, wall):
     return row
 
 
+def _prepare(model_spec, controller_spec):
+    """Build (once per process) the base model, its derived equations, the rigid design model
+    and the compiled ODE; every case with the same structure reuses them."""
+    from .linearize import reduced_dynamics
+    from .lqi import load_controller
+    from .model import load_model
+    from .simulate import _fast_functions
+
+    key = (str(model_spec), str(controller_spec))
+    if key not in _WORKERS:
+        base, spec = load_model(model_spec), load_controller(controller_spec)
+        reduced_dynamics(base, spec["rigid"])
+        _fast_functions(base, "cvodes")
+        _WORKERS[key] = (base, spec)
+    return _WORKERS[key]
+
+
 def run_case(model_spec, controller_spec, tf, overrides, cases_dir):
     """Run one case and write its files; returns its summary row. Never raises for a bad
     case: its status says what went wrong."""
-    from .lqi import load_controller, lqi
-    from .model import load_model
+    from .lqi import lqi
     from .simulate import simulate
 
-    key = (str(model_spec), str(controller_spec))
     cid = case_id(overrides)
     start = time.perf_counter()
     try:
-        if key not in _WORKERS:
-            _WORKERS[key] = (load_model(model_spec), load_controller(controller_spec))
-        base, spec = _WORKERS[key]
+        base, spec = _prepare(model_spec, controller_spec)
         model = base.with_overrides(overrides)
         ctrl = lqi(model, spec["target"], spec["Q"], spec["R"], rigid=spec["rigid"])
         res = simulate(model, ctrl, spec["start"], tf or spec["tf"], spec["dt"])
@@ -317,9 +330,11 @@ def _execute(todo, model, controller, tf, cases_dir, workers, executor, schedule
     import multiprocessing
     from concurrent.futures.process import BrokenProcessPool
 
-    # fork where there is one: no re-import of the caller's script (no __main__ guard needed);
-    # workers start with nothing built and build the model once each (run_case's memo)
+    # fork where there is one: no re-import of the caller's script (no __main__ guard needed),
+    # and the workers inherit the model built once in this process
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    if method == "fork":
+        _prepare(model, controller)  # built once here; the forked workers inherit it
     ctx = multiprocessing.get_context(method)
     with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
         futures = [pool.submit(run_case, *a) for a in args]

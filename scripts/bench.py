@@ -129,7 +129,7 @@ def main(argv=None):
         except ImportError:
             bench_sweep = None
         if bench_sweep is not None:
-            bench_sweep(row)
+            bench_sweep(row, args.repeat)
     return 0
 
 
