@@ -5,12 +5,25 @@ model's equations of motion come from CasADi automatic differentiation of its en
 """
 
 from .errors import FlexarmError, ModelFileError, OverrideError, StateError
+from .linearize import linearize
+from .lqi import LQIController, load_controller, lqi
 from .model import Model, load_model
+from .simulate import SimulationResult, simulate
+from .sweep import cases_from_csv, grid_cases, sweep
 
 __version__ = "0.1.0"
 
 __all__ = [
     "FlexarmError",
+    "LQIController",
+    "SimulationResult",
+    "cases_from_csv",
+    "grid_cases",
+    "linearize",
+    "load_controller",
+    "lqi",
+    "simulate",
+    "sweep",
     "Model",
     "ModelFileError",
     "OverrideError",
