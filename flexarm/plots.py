@@ -12,6 +12,18 @@ from .io import atomic_path  # noqa: E402
 __all__ = ["plot_arm_shapes"]
 
 
+def _cube_axes(ax, points):
+    """Equal axes (a cube) around 3 x K points in {0}, labelled."""
+    centre = points.mean(axis=1)
+    half = max(np.ptp(points, axis=1).max() / 2, 0.1)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(centre[2] - half, centre[2] + half)
+    ax.set_xlabel("x0 [m]")
+    ax.set_ylabel("y0 [m]")
+    ax.set_zlabel("z0 [m]")
+
+
 def plot_arm_shapes(model, q, path, title=None):
     """Draw the arm at q (flexible) and with its modal coordinates zeroed (rigid), together."""
     f = centerline_function(model.chain)
@@ -26,15 +38,7 @@ def plot_arm_shapes(model, q, path, title=None):
     ax.plot(*flex_pts, "C0-", lw=2.5, label="flexible")
     tip = model.frame(q, "tip")
     ax.scatter(*tip[:3, 3], color="C3", s=30, label="tip frame")
-    allp = np.hstack([flex_pts, rigid_pts])
-    centre = allp.mean(axis=1)
-    half = max(np.ptp(allp, axis=1).max() / 2, 0.1)
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(centre[2] - half, centre[2] + half)
-    ax.set_xlabel("x0 [m]")
-    ax.set_ylabel("y0 [m]")
-    ax.set_zlabel("z0 [m]")
+    _cube_axes(ax, np.hstack([flex_pts, rigid_pts]))
     ax.set_title(title or f"{model.name}: flexible and rigid shapes")
     ax.legend(loc="upper left", fontsize=8)
     text = ", ".join(f"{n}={v:.3g}" for n, v in zip(model.coordinates, q) if abs(v) > 0)
@@ -113,20 +117,12 @@ def animate_arm(model, result, path, frames=60, magnify=None, fps=15):
         q = result.q[k].copy()
         q[fi] *= magnify
         pts.append(np.array(f(q)))
-    allp = np.hstack(pts)
-    centre = allp.mean(axis=1)
-    half = max(np.ptp(allp, axis=1).max() / 2, 0.1)
     fig = plt.figure(figsize=(6, 5.5))
     ax = fig.add_subplot(projection="3d")
     (line,) = ax.plot([], [], [], "C0-", lw=2.5)
     (ghost,) = ax.plot(*pts[-1], "k--", lw=0.8, alpha=0.5, label="final")
     text = ax.text2D(0.02, 0.95, "", transform=ax.transAxes, fontsize=9)
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(centre[2] - half, centre[2] + half)
-    ax.set_xlabel("x0 [m]")
-    ax.set_ylabel("y0 [m]")
-    ax.set_zlabel("z0 [m]")
+    _cube_axes(ax, np.hstack(pts))
     ax.set_title(f"{model.name}: deformation x{magnify:g}", fontsize=10)
 
     def draw(i):
