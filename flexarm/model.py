@@ -161,6 +161,33 @@ class Model:
             raise ValueError(f"no frame named {name!r}; frames are {', '.join(f.name_out())}.")
         return np.array(f(q=self.check_q(q))[name])
 
+    def station(self, q, link, xi=1.0, part="outside", point=None):
+        """Frame (4x4 in {0}) of the section at station xi in [0, 1] of a flexible link's
+        segment (``part``: "whole" for a revolute link, "outside" or "inside" for a prismatic
+        one); with ``point=(y, z)`` (beam section axes) the position of that cross-section
+        point instead (eq. 8)."""
+        index = link - 1 if isinstance(link, int) else int(str(link).removeprefix("link")) - 1
+        if not 0 <= index < len(self.chain.links):
+            raise ValueError(f"no link {link!r} in {self.name}.")
+        lk = self.chain.links[index]
+        if not lk.flexible:
+            raise ValueError(f"{lk.name} is rigid: it has no stations.")
+        part = "whole" if not lk.prismatic and part == "outside" else part
+        if not 0.0 <= float(xi) <= 1.0:
+            raise ValueError(f"the station xi must lie in [0, 1], got {xi}.")
+        key = ("station", index, part, float(xi))
+        cache = self.chain.__dict__.setdefault("_stations", {})
+        if key not in cache:
+            cache[key] = self.chain.station_function(index, part, float(xi))
+        T = np.array(cache[key](self.check_q(q)))
+        if point is None:
+            return T
+        y, z = point
+        # section axes of the beam form (eq. 6) mapped into the link's axes
+        A = lk.axis_matrix
+        local = A @ np.array([0.0, y, z])
+        return (T @ np.append(local, 1.0))[:3]
+
     def frames(self, q):
         """All named frames, {name: 4x4 array}."""
         out = self.chain.frames_function(q=self.check_q(q))

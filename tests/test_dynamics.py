@@ -405,3 +405,39 @@ def test_offset_payload_twists_and_bends_by_the_hand_calculation():
     qc = centred.static_equilibrium(q)
     assert abs(np.sum(qc[phi])) < 1e-12 and np.max(np.abs(qc[v])) < 1e-12
     assert np.sum(qc[u]) == pytest.approx(-deflection, rel=1e-4)
+
+
+# ---------------------------------------------------------------- Case I and Case II get dynamics
+@pytest.mark.parametrize("name", ["two_link_flexible", "revolute_prismatic"])
+def test_case_I_and_II_have_positive_mass_and_frequencies(name, rng):
+    model = load_model(name)
+    for _ in range(3):
+        q = rng.uniform(-0.002, 0.002, model.nq)
+        q[0], q[1] = rng.uniform(-2, 2), (rng.uniform(0.05, 0.35) if name == "revolute_prismatic"
+                                          else rng.uniform(-2, 2))
+        M = np.array(model.dynamics.mass_matrix(q))
+        assert np.linalg.eigvalsh(M).min() > 0 and np.allclose(M, M.T, atol=1e-14)
+        assert np.all(model.natural_frequencies(q) > 0)
+
+
+def test_case_I_conserves_energy():
+    """Case I undamped, unforced, gravity on: |dE|/E < 1e-6 over 0.2 s (measured 4e-8) with
+    CVODES at rtol = atol = 1e-10. (Case II's Timoshenko shear modes lie near 94 kHz, beyond
+    what a test can resolve for long.)"""
+    model = load_model("two_link_flexible", {"joints.damping": [0.0, 0.0],
+                                             "link1.structural_damping": 0.0,
+                                             "link2.structural_damping": 0.0})
+    n = model.nq
+    x = ca.SX.sym("x", 2 * n)
+    F = ca.integrator("F", "cvodes", {"x": x, "ode": model.dynamics.ode(x, ca.DM.zeros(2))}, 0,
+                      0.2, {"abstol": 1e-10, "reltol": 1e-10, "max_num_steps": 100000})
+    x0 = np.zeros(2 * n)
+    x0[0], x0[1], x0[2] = 0.3, -0.4, 0.001
+    x0[n:n + 2] = [1.0, -1.0]
+    xf = np.array(F(x0=x0)["xf"]).ravel()
+
+    def energy(z):
+        e = model.dynamics.energy(z[:n], z[n:])
+        return float(e[0]) + float(e[1])
+
+    assert abs(energy(xf) - energy(x0)) / abs(energy(x0)) < 1e-6

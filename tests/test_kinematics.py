@@ -128,3 +128,21 @@ def test_timoshenko_slope_is_independent_of_the_deflection():
     local = np.linalg.solve(model.frame(q, "1"), model.frame(q, "1e"))
     np.testing.assert_allclose(local[:3, 3], [0.5, 0, 0], atol=1e-15)  # the axis does not move
     assert local[1, 0] == pytest.approx(0.02, abs=1e-15)  # but the section turns (eq. 9)
+
+
+def test_station_and_cross_section_point(spherical):
+    """The section point (y, z) = (R, 0) of link 3's tip section (beam axes; y is x3 here) of
+    an untwisted-but-for-phi link: eq. (8) with eq. (17) turns it about z3 by phi, from +x3
+    towards +y3 (small rotation: the y3 component is R phi, the x3 component stays R)."""
+    q = np.zeros(9)
+    q[:3] = 0.0, 0.0, 0.4
+    phi = 0.01
+    q[spherical.coordinates.index("phi1")] = phi
+    R = 0.00635
+    p = spherical.station(q, 3, 1.0, point=(R, 0.0))  # beam y = link x3
+    tip = spherical.station(q, 3, 1.0)
+    np.testing.assert_allclose(tip, spherical.frame(q, "4"), atol=1e-15)
+    local = np.linalg.solve(spherical.frame(q, "3"), np.append(p, 1.0))[:3]
+    np.testing.assert_allclose(local, [R, R * phi, 0.4], atol=1e-15)  # small rotation, eq. (17)
+    with pytest.raises(ValueError, match="rigid"):
+        spherical.station(q, 2)
