@@ -275,6 +275,7 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     del load_model
     out = ensure_dir(out)
     cases_dir = ensure_dir(out / "cases")
+    _clean_stale(cases_dir)
     ids = [case_id(c) for c in cases]
     rows = {cid: _done(cases_dir, cid) for cid in ids}
     todo = [(cid, c) for cid, c in zip(ids, cases) if rows[cid] is None]
@@ -317,6 +318,22 @@ def _bar(total, initial, progress):
                 dynamic_ncols=True)
 
 
+def _ignore_sigint():
+    """Workers leave Ctrl-C to the parent, which stops them."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _clean_stale(cases_dir):
+    """Remove temporaries left by cases that were stopped mid-write."""
+    for tmp in Path(cases_dir).glob(".*.tmp.*"):
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+
+
 def _execute(todo, model, controller, tf, cases_dir, workers, executor, scheduler, dask_local):
     args = [(str(model), str(controller), tf, c, str(cases_dir)) for _, c in todo]
     if executor == "dask":
@@ -336,18 +353,28 @@ def _execute(todo, model, controller, tf, cases_dir, workers, executor, schedule
     if method == "fork":
         _prepare(model, controller)  # built once here; the forked workers inherit it
     ctx = multiprocessing.get_context(method)
-    with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
+    pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_ignore_sigint)
+    try:
         futures = [pool.submit(run_case, *a) for a in args]
-        try:
-            for fut in as_completed(futures):
-                yield fut.result()
-        except KeyboardInterrupt:
-            for fut in futures:
-                fut.cancel()
-            raise
-        except BrokenProcessPool:
-            raise SweepError("a worker process died (out of memory or killed); finished cases "
-                             "are on disk, run the sweep again to resume.") from None
+        for fut in as_completed(futures):
+            yield fut.result()
+    except KeyboardInterrupt:
+        # Ctrl-C: stop at once; cases being computed are dropped (their files are written
+        # atomically, so none is half there) and finished ones stay on disk. A second
+        # interrupt during this cleanup is ignored.
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        workers_alive = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in workers_alive:
+            proc.terminate()
+        raise
+    except BrokenProcessPool:
+        raise SweepError("a worker process died (out of memory or killed); finished cases "
+                         "are on disk, run the sweep again to resume.") from None
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _execute_dask(args, scheduler, local_workers):
