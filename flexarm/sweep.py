@@ -225,7 +225,7 @@ def _done(cases_dir, cid):
 
 # ---------------------------------------------------------------- the sweep
 def sweep(model, controller, cases, out, workers=None, executor="process", scheduler=None,
-          tf=None, progress=True, dask_local=None):
+          tf=None, progress=True, dask_local=None, plots=True):
     """Run PTP cases and compare them.
 
     Parameters
@@ -247,6 +247,8 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
         Final time (default: the controller file's).
     progress : bool
         Show a tqdm bar.
+    plots : bool
+        Write the comparison plots at the end.
 
     Returns
     -------
@@ -303,9 +305,10 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     if interrupted:
         raise KeyboardInterrupt
     ordered = [rows[cid] for cid in ids]
-    from .plots import plot_sweep
+    if plots:
+        from .plots import plot_sweep
 
-    plot_sweep(ordered, cases, out, cases_dir)
+        plot_sweep(ordered, cases, out, cases_dir)
     return ordered
 
 
