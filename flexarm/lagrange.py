@@ -7,8 +7,6 @@ stiffness-proportional structural damping of the modal coordinates, K_f = d2(str
 the current configuration (it depends on the protruding length r).
 """
 
-from dataclasses import dataclass
-
 import casadi as ca
 import numpy as np
 

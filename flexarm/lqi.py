@@ -6,7 +6,6 @@ integrals without ``rigid``. The law is u = -K [x - x_d; integral e]; python-con
 Riccati equation.
 """
 
-import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -123,7 +122,6 @@ def lqi(model, target, Q, R, rigid=True):
                               f"got {target.size}.")
     q_t = model.check_q(q_t, "the target")
     sys = linearize(model, q_t, rigid=rigid)
-    n = sys.nstates // 2
     nx = sys.nstates
     Qw = _weight("Q", Q, nx + nj, definite=False)
     Rw = _weight("R", R, nj, definite=True)
@@ -184,6 +182,3 @@ def load_controller(spec):
             raise ControllerError(f"{path}: key '{key}' must be a positive number.")
     return out
 
-
-def controller_json(ctrl):
-    return json.dumps(ctrl.to_dict())

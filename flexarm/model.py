@@ -3,7 +3,6 @@
 import math
 from functools import cached_property
 
-import casadi as ca
 import numpy as np
 from scipy.linalg import eigh
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .codegen import compile_function
-from .errors import FlexarmError, StateError
+from .codegen import compile_function, last_library
+from .errors import FlexarmError
 from .io import atomic_path, versions
 
 __all__ = ["simulate", "SimulationResult", "tip_deformation"]
@@ -170,16 +170,10 @@ def _fast_functions(model, integrator):
     if compiled is not fun:
         # the integrator's Newton matrix by differences of the compiled code (as SUNDIALS
         # itself does by default); exact AD Jacobians stay available on model.dynamics
-        compiled = ca.external(compiled.name(), compiled.name() and _library_of(compiled),
+        compiled = ca.external(compiled.name(), last_library(compiled.name()),
                                {"enable_fd": True, "fd_method": "forward"})
     cache[key] = (compiled, stats)
     return cache[key]
-
-
-def _library_of(ext):
-    from .codegen import last_library
-
-    return last_library(ext.name())
 
 
 def _closed_loop(model, controller, integrator):

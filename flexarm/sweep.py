@@ -260,7 +260,6 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     if executor not in ("process", "dask"):
         raise SweepError(f"executor must be 'process' or 'dask', not {executor!r}.")
     # validate every case before anything runs: a bad key stops the sweep, a bad value is a case
-    from .model import load_model
     from .lqi import load_controller
     from .spec import _schema_for, read_model_file
 
@@ -274,7 +273,6 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
             if _schema_for(base_raw, parts) is None and not (
                     len(parts) >= 3 and parts[-1] in "xyz" and _schema_for(base_raw, parts[:-1])):
                 raise SweepError(f"unknown override key '{k}' in the cases.")
-    del load_model
     out = ensure_dir(out)
     cases_dir = ensure_dir(out / "cases")
     _clean_stale(cases_dir)

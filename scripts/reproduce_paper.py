@@ -13,7 +13,6 @@ Exit status 0 when every statement holds, 1 otherwise, 2 for bad input.
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 

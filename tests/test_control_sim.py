@@ -4,12 +4,11 @@ import json
 import subprocess
 import sys
 
-import casadi as ca
 import control
 import numpy as np
 import pytest
 
-from flexarm import StateError, load_model
+from flexarm import StateError
 from flexarm.linearize import linearize, reduced_dynamics
 from flexarm.lqi import ControllerError, load_controller, lqi
 from flexarm.paper import check_statements

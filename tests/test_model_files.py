@@ -1,7 +1,6 @@
 """Bad model files and overrides: one sentence naming the file and the key, a ValueError."""
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
