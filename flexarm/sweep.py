@@ -300,6 +300,12 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     # reached only on success or Ctrl-C; any other failure leaves an earlier summary untouched
     finished = [rows[cid] for cid in ids if rows.get(cid) is not None]
     _write_summary(out / "summary.csv", cases, finished)
+    from .io import versions
+
+    write_text_atomic(out / "sweep.json", json.dumps({
+        "model": str(model), "controller": str(controller), "tf": tf, "versions": versions(),
+        "cases": [{"case_id": cid, "overrides": _plain(c)} for cid, c in zip(ids, cases)],
+        "finished": len(finished)}, indent=1))
     if interrupted:
         raise KeyboardInterrupt
     ordered = [rows[cid] for cid in ids]

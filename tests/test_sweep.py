@@ -76,6 +76,8 @@ def test_a_grid_of_four_gives_four_rows_with_their_overrides(grid_run):
     for case in cases:
         assert (out / "cases" / f"{case_id(case)}.npz").exists()
     assert (out / "sweep_heatmaps.png").exists() and (out / "sweep_overlay.png").exists()
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["finished"] == 4 and "casadi" in meta["versions"] and len(meta["cases"]) == 4
 
 
 def test_resuming_recomputes_nothing(grid_run):
