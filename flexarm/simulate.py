@@ -322,10 +322,9 @@ def _solver_message(exc):
 
 def _accumulate(total, st):
     total["chunks"] += 1
-    for key, alias in (("nsteps", "nsteps"), ("nfevals", "nfevals"), ("nlinsetups", "nlinsetups"),
-                       ("njevals", "njevals")):
+    for key in ("nsteps", "nfevals", "nlinsetups", "njevals"):
         if key in st:
-            total[alias] += int(st[key])
+            total[key] += int(st[key])
 
 
 def _outside(state, stroke):
