@@ -445,22 +445,30 @@ class Chain:
 
 
 def centerline_function(chain, points=21):
-    """CasADi Function q -> (3, K) points along the neutral axes of the whole chain.
+    """CasADi Function q -> one (3, K_i) polyline per link ("link1" ...) along its neutral axis.
 
-    Rigid links are drawn from their joint frame's origin to their distal frame's origin;
-    flexible segments are sampled at ``points`` stations (inside parts from the inner end).
+    A link's polyline runs from its joint frame's origin through its stations (flexible
+    segments sampled at ``points`` stations; a prismatic link from its inner end to its tip)
+    to the next joint frame's origin, so the DH offsets are drawn as part of the link before.
     """
     q = chain.q_symbol
-    cols = [ca.DM.zeros(3)]
-    for (base, distal), link in zip(chain.link_frames(q), chain.links):
+    pairs = chain.link_frames(q)
+    lines = []
+    for i, ((base, distal), link) in enumerate(zip(pairs, chain.links)):
+        cols = [base[:3, 3]]
         if not link.flexible:
             if link.prismatic:
-                cols.append(chain.inner_frame(q, base, link)[:3, 3])
-            cols += [base[:3, 3], distal[:3, 3]]
-            continue
-        for seg in reversed(link.segments):
-            xis = np.linspace(0.0, 1.0, points)
-            if seg.part == "inside":
-                xis = xis[::-1]
-            cols += [chain.segment_frame(q, base, link, seg, float(x))[:3, 3] for x in xis]
-    return ca.Function("centerline", [q], [ca.horzcat(*cols)], ["q"], ["points"])
+                cols = [chain.inner_frame(q, base, link)[:3, 3]]
+            cols.append(distal[:3, 3])
+        else:
+            cols = []
+            for seg in reversed(link.segments):
+                xis = np.linspace(0.0, 1.0, points)
+                if seg.part == "inside":
+                    xis = xis[::-1]
+                cols += [chain.segment_frame(q, base, link, seg, float(x))[:3, 3] for x in xis]
+        if i + 1 < len(pairs):
+            cols.append(pairs[i + 1][0][:3, 3])
+        lines.append(ca.horzcat(*cols))
+    names = [link.name for link in chain.links]
+    return ca.Function("centerline", [q], lines, ["q"], names)

@@ -12,6 +12,15 @@ from .io import atomic_path  # noqa: E402
 __all__ = ["plot_arm_shapes"]
 
 
+def _polylines(model, q):
+    """{link name: 3 x K points} of the arm at q."""
+    f = model.chain.__dict__.get("_centerline")
+    if f is None:
+        f = model.chain.__dict__["_centerline"] = centerline_function(model.chain)
+    out = f(q=q)
+    return {name: np.array(out[name]) for name in f.name_out()}
+
+
 def _cube_axes(ax, points):
     """Equal axes (a cube) around 3 x K points in {0}, labelled."""
     centre = points.mean(axis=1)
@@ -26,19 +35,19 @@ def _cube_axes(ax, points):
 
 def plot_arm_shapes(model, q, path, title=None):
     """Draw the arm at q (flexible) and with its modal coordinates zeroed (rigid), together."""
-    f = centerline_function(model.chain)
     q = model.check_q(q)
     rigid = q.copy()
     rigid[model.flexible_index] = 0.0
-    flex_pts = np.array(f(q))
-    rigid_pts = np.array(f(rigid))
+    flex_lines, rigid_lines = _polylines(model, q), _polylines(model, rigid)
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
-    ax.plot(*rigid_pts, "k--", lw=1.5, label="rigid (modal coordinates zero)")
-    ax.plot(*flex_pts, "C0-", lw=2.5, label="flexible")
+    for k, (name, pts) in enumerate(flex_lines.items()):
+        lw = 5.0 if not model.chain.links[k].flexible else 2.5
+        ax.plot(*rigid_lines[name], "k--", lw=1.0, label="rigid (modal coordinates zero)" if k == 0 else None)
+        ax.plot(*pts, f"C{k}-", lw=lw, alpha=0.85, label=name)
     tip = model.frame(q, "tip")
     ax.scatter(*tip[:3, 3], color="C3", s=30, label="tip frame")
-    _cube_axes(ax, np.hstack([flex_pts, rigid_pts]))
+    _cube_axes(ax, np.hstack(list(flex_lines.values()) + list(rigid_lines.values())))
     ax.set_title(title or f"{model.name}: flexible and rigid shapes")
     ax.legend(loc="upper left", fontsize=8)
     text = ", ".join(f"{n}={v:.3g}" for n, v in zip(model.coordinates, q) if abs(v) > 0)
@@ -106,7 +115,6 @@ def animate_arm(model, result, path, frames=60, magnify=None, fps=15):
     """GIF of the arm during a manoeuvre, the deformation magnified (and said so)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    f = centerline_function(model.chain)
     fi = model.flexible_index
     peak = max(np.max(np.abs(result.q[:, fi])) if fi else 0.0, 1e-12)
     if magnify is None:
@@ -116,7 +124,7 @@ def animate_arm(model, result, path, frames=60, magnify=None, fps=15):
     for k in idx:
         q = result.q[k].copy()
         q[fi] *= magnify
-        pts.append(np.array(f(q)))
+        pts.append(np.hstack(list(_polylines(model, q).values())))
     fig = plt.figure(figsize=(6, 5.5))
     ax = fig.add_subplot(projection="3d")
     (line,) = ax.plot([], [], [], "C0-", lw=2.5)
