@@ -6,6 +6,7 @@ with a non-zero exit status, and no traceback.
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -259,7 +260,11 @@ def main(argv=None):
         return 2
     except KeyboardInterrupt:
         print("flexarm: interrupted; finished results are on disk.", file=sys.stderr)
-        return 130
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # every result is already on disk (written atomically): leave now, without waiting
+        # in the interpreter's exit hooks for worker threads of stopped process pools
+        os._exit(130)
 
 
 if __name__ == "__main__":  # pragma: no cover
