@@ -197,3 +197,13 @@ def test_unwritable_output_folder_is_one_sentence(tmp_path):
     out = run_cli("ptp", "--tf", "0.1", "--out", str(blocker / "sub"))
     assert out.returncode != 0 and "Traceback" not in out.stderr
     assert "cannot create the output folder" in out.stderr
+
+
+def test_an_integrator_failure_is_a_status_with_the_solvers_message(spherical):
+    """CVODES allowed 50 steps per chunk cannot cover the step response: the run ends with
+    status integrator_failure, SUNDIALS' own flag in the message, and the states it reached."""
+    ctrl = lqi(spherical, TARGET, PAPER["Q"], PAPER["R"])
+    res = simulate(spherical, ctrl, PAPER["start"], 1.0, 0.002, max_steps=50)
+    assert res.status == "integrator_failure"
+    assert "CV_TOO_MUCH_WORK" in res.message and "after t = 0 s" in res.message
+    assert res.t.size == res.q.shape[0] >= 1 and np.all(np.isfinite(res.q))
