@@ -1,0 +1,388 @@
+"""Trajectory optimisation of rest-to-rest PTP manoeuvres on the full flexible model.
+
+The problem (start, target, horizon, objective, limits, the models it must serve) is kept
+apart from its transcription into a nonlinear program, as rockit separates them:
+
+- ``Collocation(degree, scheme)``: direct collocation (Radau by default, being stiffly
+  accurate for the kHz torsion), with the accelerations as variables and the implicit
+  equations M(q) qdd = rhs(q, qd, tau) at the collocation points (no M^-1).
+- ``MultipleShooting(steps)``: each interval integrated by CasADi's implicit Radau
+  integrator (the ``collocation`` plugin with its own Newton solver), shooting gaps closed.
+
+CasADi Opti builds the NLP and IPOPT solves it. Start and end are static equilibria of the
+flexible model under gravity (the sagged shape) at rest; after T the input holds the arm
+there. Every solution should be replayed (``replay``) with CVODES before it is trusted.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .errors import FlexarmError
+from .linearize import static_input
+from .simulate import _fast_functions, _tip_index, tip_deformation
+
+__all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
+           "Trajectory", "OptimizationError", "replay"]
+
+
+class OptimizationError(FlexarmError):
+    """A trajectory-optimisation problem is ill-posed (bad limits, start, target...)."""
+
+
+@dataclass
+class Limits:
+    """Bounds on the manoeuvre. ``None`` leaves a quantity free."""
+
+    tau: tuple = (400.0, 400.0, 600.0)  # |tau_j| per joint (N m, N m, N)
+    rate: tuple = (3.0, 3.0, 1.5)  # |qd_j| per joint (rad/s, rad/s, m/s)
+    stroke_margin: float = 0.02  # r inside [margin, L - margin], m
+    tip: float = None  # |u|, |v| at the tip, m
+    T: tuple = (0.3, 5.0)  # bounds of a free horizon, s
+
+
+@dataclass
+class Objective:
+    """Weighted sum: effort int |tau / tau_max|^2, residual vibration int (u_dot^2 + v_dot^2 +
+    (l_phi phi_dot)^2) of the tip deformation rates (l_phi = 0.1 m turns twist into
+    displacement), and time T."""
+
+    effort: float = 1e-3
+    vibration: float = 1e3
+    time: float = 0.0
+    twist_length: float = 0.1
+
+
+@dataclass
+class Collocation:
+    degree: int = 3
+    scheme: str = "radau"  # "radau" | "legendre"
+
+
+@dataclass
+class MultipleShooting:
+    steps: int = 2  # Radau finite elements per interval (degree 3)
+
+
+@dataclass
+class Trajectory:
+    """An optimised manoeuvre: time grid, states at the interval ends, piecewise-constant
+    inputs (plus the holding input after T), IPOPT's statistics and status."""
+
+    t: np.ndarray
+    q: np.ndarray  # (N+1, nq) per model: list when robust
+    qd: np.ndarray
+    tau: np.ndarray  # (N, nj)
+    tau_hold: np.ndarray
+    T: float
+    status: str  # "ok" when IPOPT converged; otherwise "not_converged"
+    message: str
+    solve_s: float
+    iterations: int
+    objective: float
+    stats: dict = field(default_factory=dict)
+    models: list = field(default_factory=list)
+    target_q: np.ndarray = None  # the static equilibrium the manoeuvre ends in (first model)
+
+    def input_at(self, t):
+        """The input at time t (piecewise constant; the holding input after T)."""
+        if t >= self.T:
+            return self.tau_hold
+        k = min(int(t / (self.T / self.tau.shape[0])), self.tau.shape[0] - 1)
+        return self.tau[k]
+
+
+def _rest_state(model, joints):
+    q = np.zeros(model.nq)
+    q[: model.ntau] = joints
+    q = model.check_q(q)
+    q = model.static_equilibrium(q)
+    return q, static_input(model, q)
+
+
+def _collocation_coefficients(d, scheme):
+    tau = np.append(0, ca.collocation_points(d, scheme))
+    C = np.zeros((d + 1, d + 1))
+    D = np.zeros(d + 1)
+    B = np.zeros(d + 1)
+    for j in range(d + 1):
+        p = np.poly1d([1.0])
+        for r in range(d + 1):
+            if r != j:
+                p *= np.poly1d([1.0, -tau[r]]) / (tau[j] - tau[r])
+        D[j] = p(1.0)
+        dp = np.polyder(p)
+        for r in range(d + 1):
+            C[j, r] = dp(tau[r])
+        B[j] = np.polyint(p)(1.0)
+    return tau, C, D, B
+
+
+def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
+                 transcription=None, models=None, robust="mean", ipopt_options=None,
+                 verbose=False):
+    """Optimise the joint inputs of a rest-to-rest manoeuvre on the full flexible model.
+
+    Parameters
+    ----------
+    model : flexarm.Model
+    start, target : array_like
+        Joint values (n_j); the modes start and end at the static deflection under gravity.
+    T : float or None
+        Horizon, s; ``None`` makes it free within ``limits.T`` (add ``objective.time``).
+    N : int
+        Intervals of piecewise-constant input.
+    objective : Objective, optional
+    limits : Limits, optional
+    transcription : Collocation or MultipleShooting, optional
+        Default ``Collocation(3, "radau")``.
+    models : list of Model, optional
+        Robust design: one input history for all these models (e.g. payload offsets); the
+        vibration term is their mean (``robust="mean"``) or their worst (``"worst"``).
+
+    Returns
+    -------
+    Trajectory
+    """
+    objective = objective or Objective()
+    limits = limits or Limits()
+    transcription = transcription or Collocation()
+    models = list(models) if models else [model]
+    nj = model.ntau
+    start, target = np.asarray(start, float), np.asarray(target, float)
+    if start.size != nj or target.size != nj:
+        raise OptimizationError(f"start and target must give {nj} joint values.")
+    if N < 2:
+        raise OptimizationError("N must be at least 2 intervals.")
+    for j, jt in enumerate(model.chain.joints):
+        if jt.type == "prismatic":
+            L = model.chain.links[j].length
+            for name, v in (("start", start[j]), ("target", target[j])):
+                if not limits.stroke_margin <= v <= L - limits.stroke_margin:
+                    raise OptimizationError(
+                        f"the {name} {jt.name} = {v:g} m is outside the stroke with its margin "
+                        f"[{limits.stroke_margin:g}, {L - limits.stroke_margin:g}] m.")
+    tau_max = np.asarray(limits.tau, float)
+    opti = ca.Opti()
+    free_T = T is None
+    Tv = opti.variable() if free_T else T
+    if free_T:
+        opti.subject_to(opti.bounded(limits.T[0], Tv, limits.T[1]))
+        opti.set_initial(Tv, 0.5 * (limits.T[0] + limits.T[1]))
+    h = Tv / N
+    U = opti.variable(nj, N)
+    opti.subject_to(opti.bounded(-tau_max[:, None] @ np.ones((1, N)), U,
+                                 tau_max[:, None] @ np.ones((1, N))))
+    vib_terms, effort = [], ca.sumsqr(U / tau_max[:, None]) * h
+    trajectories = []
+    for m in models:
+        q0, tau0 = _rest_state(m, start)
+        qT, tauT = _rest_state(m, target)
+        X, Xs, vib, Xv, Sv = _transcribe(opti, m, transcription, U, h, N, q0, qT, objective, limits)
+        opti.subject_to(X[:, 0] == np.concatenate([q0, np.zeros(m.nq)]))
+        opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
+        trajectories.append((m, X, q0, qT, tau0, tauT, Xs))
+        vib_terms.append(vib)
+        # the initial guess: a smooth joint path, the modes at the path's static deflection
+        s = np.linspace(0, 1, N + 1)
+        smooth = 3 * s**2 - 2 * s**3
+        guess = q0[:, None] + (qT - q0)[:, None] * smooth[None, :]
+        opti.set_initial(Xv, np.vstack([guess, np.zeros((m.nq, N + 1))]) / Sv[:, None])
+        for Xk, shape in Xs:  # collocation states: the guess held over each interval
+            opti.set_initial(Xk, np.repeat(np.vstack([guess[:, :-1], np.zeros((m.nq, N))]),
+                                           shape, axis=1) / Sv[:, None])
+        opti.set_initial(U, np.outer(tau0, 1 - smooth[:-1]) + np.outer(tauT, smooth[:-1]))
+    vib = ca.mmax(ca.vertcat(*vib_terms)) if robust == "worst" else sum(vib_terms) / len(vib_terms)
+    J = objective.effort * effort + objective.vibration * vib
+    if free_T:
+        J = J + objective.time * Tv
+    opti.minimize(J)
+    options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-8, "ipopt.print_level": 5 if verbose else 0,
+               "print_time": False, "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
+    options.update(ipopt_options or {})
+    opti.solver("ipopt", options)
+    t0 = time.perf_counter()
+    try:
+        sol = opti.solve()
+        ok, getter = True, sol.value
+    except RuntimeError:
+        ok, getter = False, opti.debug.value
+    solve_s = time.perf_counter() - t0
+    stats = opti.stats()
+    converged = ok and stats.get("return_status") == "Solve_Succeeded"
+    status = "ok" if converged else "not_converged"
+    message = stats.get("return_status", "")
+    if status != "ok":
+        message = _explain(message)
+    Tval = float(getter(Tv)) if free_T else float(T)
+    qs, qds = [], []
+    for m, X, *_ in trajectories:
+        Xv = np.array(getter(X))
+        qs.append(Xv[: m.nq].T)
+        qds.append(Xv[m.nq:].T)
+    tauT = trajectories[0][5]
+    return Trajectory(
+        t=np.linspace(0, Tval, N + 1), q=qs[0] if len(qs) == 1 else qs,
+        qd=qds[0] if len(qds) == 1 else qds, tau=np.array(getter(U)).T.reshape(N, nj),
+        tau_hold=tauT, T=Tval, status=status, message=message, solve_s=solve_s,
+        iterations=int(stats.get("iter_count", -1)), objective=float(getter(J)),
+        stats={k: stats[k] for k in ("return_status", "iter_count", "success") if k in stats},
+        models=[m.name for m in models], target_q=trajectories[0][3])
+
+
+def _explain(status):
+    hints = {
+        "Infeasible_Problem_Detected": "the limits cannot be met: the horizon is likely too "
+                                       "short for the torque and rate bounds",
+        "Maximum_Iterations_Exceeded": "IPOPT stopped at its iteration limit",
+        "Restoration_Failed": "IPOPT could not restore feasibility: the limits are likely too "
+                              "tight for the horizon",
+        "Local_Infeasibility": "the limits cannot be met: the horizon is likely too short",
+    }
+    return f"{status}: {hints.get(status, 'IPOPT did not converge')}"
+
+
+def _tip_rates(m, qd):
+    idx = _tip_index(m)
+    return [sum(qd[i] for i in idx[k]) if idx[k] else 0 for k in ("u", "v", "phi")]
+
+
+def _scales(m):
+    idx = _tip_index(m)
+    qs = np.ones(m.nq)
+    qs[m.flexible_index] = 1e-2
+    qs[idx["phi"]] = 1e-4
+    return qs
+
+
+def _transcribe(opti, m, tr, U, h, N, q0, qT, objective, limits):
+    n, nj = m.nq, m.ntau
+    p = ca.DM(m.dynamics.parameter_values)
+    # variables scaled to order one: joints 1, modal deflections 1e-2 m, twists 1e-4 rad (the
+    # torsion of the centred payload is that small and makes the NLP ill-conditioned unscaled);
+    # rates x10 and accelerations x100 of those
+    qs = _scales(m)
+    S = ca.DM(np.concatenate([qs, 10 * qs]))
+    Xv = opti.variable(2 * n, N + 1)
+    X = ca.repmat(S, 1, N + 1) * Xv
+    lengths = [(j, m.chain.links[j].length) for j, jt in enumerate(m.chain.joints)
+               if jt.type == "prismatic"]
+    rate = np.asarray(limits.rate, float)
+
+    def path_constraints(Z):
+        for j in range(nj):
+            opti.subject_to(opti.bounded(-rate[j], Z[n + j, :], rate[j]))
+        for j, L in lengths:
+            opti.subject_to(opti.bounded(limits.stroke_margin, Z[j, :], L - limits.stroke_margin))
+        if limits.tip is not None:
+            g = _tip_index(m)
+            for k in ("u", "v"):
+                if g[k]:
+                    tip = sum(Z[i, :] for i in g[k])
+                    opti.subject_to(opti.bounded(-limits.tip, tip, limits.tip))
+
+    def vibration_rate(Z):
+        u, v, phi = _tip_rates(m, [Z[n + i, :] for i in range(n)])
+        return ca.sumsqr(u) + ca.sumsqr(v) + objective.twist_length**2 * ca.sumsqr(phi)
+
+    path_constraints(X)
+    extra = []
+    if isinstance(tr, Collocation):
+        d = tr.degree
+        tau_c, C, D, B = _collocation_coefficients(d, tr.scheme)
+        Xcv = opti.variable(2 * n, N * d)
+        Xc = ca.repmat(S, 1, N * d) * Xcv
+        A = ca.repmat(ca.DM(100 * qs), 1, N * d) * opti.variable(n, N * d)
+        extra = [(Xcv, d)]
+        implicit = m.dynamics.parametric["implicit"].map(N * d)
+        Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
+        res = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
+        # rows scaled to accelerations of order one: 1 / (diag M(q0) * acceleration scale)
+        Mdiag = np.diag(np.array(m.dynamics.mass_matrix(q0)))
+        res = ca.diag(ca.DM(1.0 / (Mdiag * 100 * qs))) @ res
+        opti.subject_to(ca.vec(res) == 0)
+        vib = 0
+        for k in range(N):
+            pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
+            for j in range(1, d + 1):
+                xp = sum(C[r, j] * pts[r] for r in range(d + 1))
+                col = k * d + j - 1
+                opti.subject_to(xp[:n] == h * Xc[n:, col])
+                opti.subject_to(xp[n:] == h * A[:, col])
+            end = sum(D[r] * pts[r] for r in range(d + 1))
+            opti.subject_to(X[:, k + 1] == end)
+        path_constraints(Xc)
+        # the vibration integral by the collocation quadrature (weights B on the points)
+        rates = []
+        for j in range(1, d + 1):
+            rates.append(B[j] * vibration_rate(Xc[:, j - 1::d]))
+        vib = h * sum(rates)
+    else:
+        x = ca.SX.sym("x", 2 * n)
+        u = ca.SX.sym("u", nj)
+        hs = ca.SX.sym("h")
+        f = m.dynamics.parametric["ode"](x, u, p)
+        dae = {"x": x, "p": ca.vertcat(u, hs), "ode": hs * f}
+        F = ca.integrator("shoot", "collocation", dae, 0.0, 1.0,
+                          {"number_of_finite_elements": tr.steps, "interpolation_order": 3,
+                           "collocation_scheme": "radau", "rootfinder": "newton"})
+        Fm = F.map(N)
+        out = Fm(x0=X[:, :-1], p=ca.vertcat(U, ca.repmat(h, 1, N)))
+        opti.subject_to(X[:, 1:] == out["xf"])
+        # trapezoidal vibration integral on the shooting nodes
+        vib = h * (vibration_rate(X[:, 1:-1]) + 0.5 * vibration_rate(X[:, [0, -1]]))
+    return X, extra, vib, Xv, np.array(S).ravel()
+
+
+def replay(model, traj, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
+    """Replay an optimised input open loop with CVODES (tight tolerances), then hold the final
+    input for ``hold`` seconds.
+
+    Returns
+    -------
+    dict
+        ``t``, ``q``, ``qd``, ``tip`` (u, v, phi) of the replay; ``residual_tip``: the largest
+        |tip - tip of the static equilibrium| after T; ``grid_error``: the largest difference
+        between the replay and the NLP's states at the interval ends, per coordinate group
+        (joints, modes); ``end_error``: the replay's distance from the target equilibrium at T.
+    """
+    n = model.nq
+    fun, _ = _fast_functions(model, "cvodes")
+    x = ca.MX.sym("x", 2 * n)
+    u = ca.MX.sym("u", model.ntau)
+    p = ca.DM(model.dynamics.parameter_values)
+    N = traj.tau.shape[0]
+    h = traj.T / N
+    opts = {"abstol": atol, "reltol": rtol, "max_num_steps": 200000}
+    dae = {"x": x, "p": u, "ode": fun(x, u, p)}
+    step = ca.integrator("replay", "cvodes", dae, 0.0, list(np.linspace(h / substeps, h, substeps)), opts)
+    q_nlp = traj.q if not isinstance(traj.q, list) else traj.q[0]
+    qd_nlp = traj.qd if not isinstance(traj.qd, list) else traj.qd[0]
+    state = np.concatenate([q_nlp[0], qd_nlp[0]])
+    states, times, grid = [state], [0.0], [state]
+    for k in range(N):
+        out = np.array(step(x0=state, p=traj.tau[k])["xf"]).T
+        states.extend(out)
+        times.extend(k * h + np.linspace(h / substeps, h, substeps))
+        state = out[-1]
+        grid.append(state)
+    steps_hold = max(1, int(round(hold / (h / substeps))))
+    held = ca.integrator("hold", "cvodes", dae, 0.0, list(np.linspace(hold / steps_hold, hold, steps_hold)), opts)
+    after = np.array(held(x0=state, p=traj.tau_hold)["xf"]).T
+    states.extend(after)
+    times.extend(traj.T + np.linspace(hold / steps_hold, hold, steps_hold))
+    X = np.array(states)
+    t = np.array(times)
+    tip = tip_deformation(model, X[:, :n].T)
+    static = tip_deformation(model, traj.target_q)
+    late = t > traj.T
+    residual = {k: float(np.max(np.abs(tip[k][late] - static[k]))) for k in tip}
+    G = np.array(grid)
+    nj = model.ntau
+    grid_error = {"joints": float(np.max(np.abs(G[:, :nj] - q_nlp[:, :nj]))),
+                  "modes": float(np.max(np.abs(G[:, nj:n] - q_nlp[:, nj:])))}
+    end_error = float(np.max(np.abs(G[-1, :n] - traj.target_q)))
+    return {"t": t, "q": X[:, :n], "qd": X[:, n:], "tip": tip, "residual_tip": residual,
+            "grid_error": grid_error, "end_error": end_error}
