@@ -283,17 +283,23 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     bar = _bar(len(ids), len(ids) - len(todo), progress)
     failures = sum(1 for r in rows.values() if r and r.get("status") != "ok")
     interrupted = False
+    running = _execute(todo, model, controller, tf, cases_dir, workers, executor, scheduler,
+                       dask_local) if todo else iter(())
     try:
-        if todo:
-            for row in _execute(todo, model, controller, tf, cases_dir, workers, executor,
-                                scheduler, dask_local):
-                rows[row["case_id"]] = row
-                failures += row["status"] != "ok"
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(failures=failures)
+        for row in running:
+            rows[row["case_id"]] = row
+            failures += row["status"] != "ok"
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(failures=failures)
     except KeyboardInterrupt:
         interrupted = True
+        # the interrupt may have landed outside the executor (here, in the bar): stop its
+        # workers all the same
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        running.close()
     finally:
         if bar is not None:
             bar.close()
@@ -365,10 +371,10 @@ def _execute(todo, model, controller, tf, cases_dir, workers, executor, schedule
         futures = [pool.submit(run_case, *a) for a in args]
         for fut in as_completed(futures):
             yield fut.result()
-    except KeyboardInterrupt:
-        # Ctrl-C: stop at once; cases being computed are dropped (their files are written
-        # atomically, so none is half there) and finished ones stay on disk. A second
-        # interrupt during this cleanup is ignored.
+    except (KeyboardInterrupt, GeneratorExit):
+        # Ctrl-C (here, or in the caller, which then closes this generator): stop at once;
+        # cases being computed are dropped (their files are written atomically, so none is
+        # half there) and finished ones stay on disk. A second interrupt is ignored.
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
