@@ -304,6 +304,10 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
         if bar is not None:
             bar.close()
     # reached only on success or Ctrl-C; any other failure leaves an earlier summary untouched
+    # what is on disk counts: a worker may have finished a case the interrupt kept us from hearing of
+    for cid in ids:
+        if rows.get(cid) is None:
+            rows[cid] = _done(cases_dir, cid)
     finished = [rows[cid] for cid in ids if rows.get(cid) is not None]
     _write_summary(out / "summary.csv", cases, finished)
     from .io import versions
