@@ -360,6 +360,12 @@ class Chain:
     def njoints(self):
         return len(self.joints)
 
+    @property
+    def prismatic(self):
+        """[(index, L)] of the prismatic joints: their stroke is (0, L) of their link."""
+        return [(j, self.links[j].length) for j, jt in enumerate(self.joints)
+                if jt.type == "prismatic"]
+
     def segment_length(self, q, link, seg):
         """Current length of a segment: L (whole), r (outside) or L - r (inside)."""
         if seg.part == "whole":

@@ -101,14 +101,12 @@ class Model:
             )
         if not np.all(np.isfinite(q)):
             raise StateError(f"{what} has a non-finite entry.")
-        for joint, link in zip(self.chain.joints, self.chain.links):
-            if joint.type == "prismatic":
-                r = q[link.index]
-                if not 0.0 < r < link.length:
-                    raise StateError(
-                        f"the protruding length {joint.name} = {r:g} m is outside the stroke "
-                        f"(0, {link.length:g}) m of {link.name}."
-                    )
+        for j, L in self.chain.prismatic:
+            if not 0.0 < q[j] < L:
+                raise StateError(
+                    f"the protruding length {self.chain.joints[j].name} = {q[j]:g} m is outside "
+                    f"the stroke (0, {L:g}) m of {self.chain.links[j].name}."
+                )
         return q
 
     def _vector(self, x, n, what):
@@ -121,8 +119,7 @@ class Model:
 
     def stroke(self):
         """{joint name: (0, L)} of each prismatic joint."""
-        return {j.name: (0.0, self.chain.links[i].length)
-                for i, j in enumerate(self.chain.joints) if j.type == "prismatic"}
+        return {self.chain.joints[j].name: (0.0, L) for j, L in self.chain.prismatic}
 
     # ------------------------------------------------------------------ numeric API
     def mass_matrix(self, q):

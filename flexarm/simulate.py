@@ -240,8 +240,7 @@ def simulate(model, controller, q0, tf, dt, integrator="cvodes", rtol=1e-6, atol
         opts["suppress_algebraic"] = True  # qdd carries the kHz torsion: no error test on it
     times = np.round(np.arange(0.0, tf + 0.5 * dt, dt) / dt) * dt
     times = times[times <= tf + 1e-12]
-    stroke = [(j, model.chain.links[j].length) for j, jt in enumerate(model.chain.joints)
-              if jt.type == "prismatic"]
+    stroke = model.chain.prismatic
     state = np.concatenate([q0, qd0, np.zeros(nj)])
     alg_guess = None
     if integrator == "idas":
