@@ -156,14 +156,12 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         raise OptimizationError(f"start and target must give {nj} joint values.")
     if N < 2:
         raise OptimizationError("N must be at least 2 intervals.")
-    for j, jt in enumerate(model.chain.joints):
-        if jt.type == "prismatic":
-            L = model.chain.links[j].length
-            for name, v in (("start", start[j]), ("target", target[j])):
-                if not limits.stroke_margin <= v <= L - limits.stroke_margin:
-                    raise OptimizationError(
-                        f"the {name} {jt.name} = {v:g} m is outside the stroke with its margin "
-                        f"[{limits.stroke_margin:g}, {L - limits.stroke_margin:g}] m.")
+    for j, L in model.chain.prismatic:
+        for name, v in (("start", start[j]), ("target", target[j])):
+            if not limits.stroke_margin <= v <= L - limits.stroke_margin:
+                raise OptimizationError(
+                    f"the {name} {model.chain.joints[j].name} = {v:g} m is outside the stroke "
+                    f"with its margin [{limits.stroke_margin:g}, {L - limits.stroke_margin:g}] m.")
     tau_max = np.asarray(limits.tau, float)
     opti = ca.Opti()
     free_T = T is None
@@ -180,12 +178,12 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     for m in models:
         q0, tau0 = _rest_state(m, start)
         qT, tauT = _rest_state(m, target)
-        X, Xs, vib, Xv, Sv = _transcribe(opti, m, transcription, U, h, N, q0, qT, objective, limits)
+        X, Xs, vib, Xv, Sv = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits)
         opti.subject_to(X[:, 0] == np.concatenate([q0, np.zeros(m.nq)]))
         opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
         trajectories.append((m, X, q0, qT, tau0, tauT, Xs))
         vib_terms.append(vib)
-        # the initial guess: a smooth joint path, the modes at the path's static deflection
+        # the initial guess: a smooth path from one static equilibrium to the other, at rest
         s = np.linspace(0, 1, N + 1)
         smooth = 3 * s**2 - 2 * s**3
         guess = q0[:, None] + (qT - q0)[:, None] * smooth[None, :]
@@ -257,7 +255,7 @@ def _scales(m):
     return qs
 
 
-def _transcribe(opti, m, tr, U, h, N, q0, qT, objective, limits):
+def _transcribe(opti, m, tr, U, h, N, q0, objective, limits):
     n, nj = m.nq, m.ntau
     p = ca.DM(m.dynamics.parameter_values)
     # variables scaled to order one: joints 1, modal deflections 1e-2 m, twists 1e-4 rad (the
@@ -267,8 +265,7 @@ def _transcribe(opti, m, tr, U, h, N, q0, qT, objective, limits):
     S = ca.DM(np.concatenate([qs, 10 * qs]))
     Xv = opti.variable(2 * n, N + 1)
     X = ca.repmat(S, 1, N + 1) * Xv
-    lengths = [(j, m.chain.links[j].length) for j, jt in enumerate(m.chain.joints)
-               if jt.type == "prismatic"]
+    lengths = m.chain.prismatic
     rate = np.asarray(limits.rate, float)
 
     def path_constraints(Z):
@@ -291,7 +288,7 @@ def _transcribe(opti, m, tr, U, h, N, q0, qT, objective, limits):
     extra = []
     if isinstance(tr, Collocation):
         d = tr.degree
-        tau_c, C, D, B = _collocation_coefficients(d, tr.scheme)
+        _, C, D, B = _collocation_coefficients(d, tr.scheme)
         Xcv = opti.variable(2 * n, N * d)
         Xc = ca.repmat(S, 1, N * d) * Xcv
         A = ca.repmat(ca.DM(100 * qs), 1, N * d) * opti.variable(n, N * d)
@@ -303,7 +300,6 @@ def _transcribe(opti, m, tr, U, h, N, q0, qT, objective, limits):
         Mdiag = np.diag(np.array(m.dynamics.mass_matrix(q0)))
         res = ca.diag(ca.DM(1.0 / (Mdiag * 100 * qs))) @ res
         opti.subject_to(ca.vec(res) == 0)
-        vib = 0
         for k in range(N):
             pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
             for j in range(1, d + 1):
