@@ -260,19 +260,19 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     if executor not in ("process", "dask"):
         raise SweepError(f"executor must be 'process' or 'dask', not {executor!r}.")
     # validate every case before anything runs: a bad key stops the sweep, a bad value is a case
+    from .errors import OverrideError
     from .lqi import load_controller
-    from .spec import _schema_for, read_model_file
+    from .spec import apply_overrides, read_model_file
 
     base_raw = read_model_file(model)[0]
     load_controller(controller)
     for case in cases:
         if not isinstance(case, dict) or not case:
             raise SweepError(f"a case must be a non-empty dict of overrides, got {case!r}.")
-        for k in case:
-            parts = str(k).split(".")
-            if _schema_for(base_raw, parts) is None and not (
-                    len(parts) >= 3 and parts[-1] in "xyz" and _schema_for(base_raw, parts[:-1])):
-                raise SweepError(f"unknown override key '{k}' in the cases.")
+        try:
+            apply_overrides(base_raw, case)  # the keys' check of load_model, before anything runs
+        except OverrideError as exc:
+            raise SweepError(f"in the cases: {exc}") from None
     out = ensure_dir(out)
     cases_dir = ensure_dir(out / "cases")
     _clean_stale(cases_dir)
