@@ -22,6 +22,7 @@ import numpy as np
 
 from .errors import FlexarmError
 from .linearize import static_input
+from .codegen import compile_function
 from .simulate import _fast_functions, _tip_index, tip_deformation
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
@@ -122,7 +123,7 @@ def _collocation_coefficients(d, scheme):
 
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                  transcription=None, models=None, robust="mean", ipopt_options=None,
-                 verbose=False):
+                 derivatives="pointwise", verbose=False):
     """Optimise the joint inputs of a rest-to-rest manoeuvre on the full flexible model.
 
     Parameters
@@ -174,11 +175,12 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     opti.subject_to(opti.bounded(-tau_max[:, None] @ np.ones((1, N)), U,
                                  tau_max[:, None] @ np.ones((1, N))))
     vib_terms, effort = [], ca.sumsqr(U / tau_max[:, None]) * h
-    trajectories = []
+    trajectories, heavy = [], []
     for m in models:
         q0, tau0 = _rest_state(m, start)
         qT, tauT = _rest_state(m, target)
-        X, Xs, vib, Xv, Sv = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits)
+        X, Xs, vib, Xv, Sv = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits,
+                                           heavy)
         opti.subject_to(X[:, 0] == np.concatenate([q0, np.zeros(m.nq)]))
         opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
         trajectories.append((m, X, q0, qT, tau0, tauT, Xs))
@@ -199,6 +201,8 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     opti.minimize(J)
     options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-8, "ipopt.print_level": 5 if verbose else 0,
                "print_time": False, "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
+    if heavy and derivatives == "pointwise":
+        options.update(_pointwise_derivatives(opti, heavy))
     options.update(ipopt_options or {})
     opti.solver("ipopt", options)
     t0 = time.perf_counter()
@@ -226,7 +230,8 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         qd=qds[0] if len(qds) == 1 else qds, tau=np.array(getter(U)).T.reshape(N, nj),
         tau_hold=tauT, T=Tval, status=status, message=message, solve_s=solve_s,
         iterations=int(stats.get("iter_count", -1)), objective=float(getter(J)),
-        stats={k: stats[k] for k in ("return_status", "iter_count", "success") if k in stats},
+        stats={k: stats[k] for k in stats
+               if k in ("return_status", "iter_count", "success") or k.startswith("t_wall_nlp")},
         models=[m.name for m in models], target_q=trajectories[0][3])
 
 
@@ -255,7 +260,7 @@ def _scales(m):
     return qs
 
 
-def _transcribe(opti, m, tr, U, h, N, q0, objective, limits):
+def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy):
     n, nj = m.nq, m.ntau
     p = ca.DM(m.dynamics.parameter_values)
     # variables scaled to order one: joints 1, modal deflections 1e-2 m, twists 1e-4 rad (the
@@ -293,13 +298,17 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits):
         Xc = ca.repmat(S, 1, N * d) * Xcv
         A = ca.repmat(ca.DM(100 * qs), 1, N * d) * opti.variable(n, N * d)
         extra = [(Xcv, d)]
-        implicit = m.dynamics.parametric["implicit"].map(N * d)
+        implicit = _fast_functions(m, "idas")[0].map(N * d)
         Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
-        res = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
+        raw = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
         # rows scaled to accelerations of order one: 1 / (diag M(q0) * acceleration scale)
         Mdiag = np.diag(np.array(m.dynamics.mass_matrix(q0)))
-        res = ca.diag(ca.DM(1.0 / (Mdiag * 100 * qs))) @ res
-        opti.subject_to(ca.vec(res) == 0)
+        row_scale = 1.0 / (Mdiag * 100 * qs)
+        res = ca.diag(ca.DM(row_scale)) @ raw
+        constraint = ca.vec(res) == 0
+        opti.subject_to(constraint)
+        heavy.append(_Residuals(m, ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc), row_scale,
+                                constraint, raw))
         for k in range(N):
             pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
             for j in range(1, d + 1):
@@ -330,6 +339,106 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits):
         # trapezoidal vibration integral on the shooting nodes
         vib = h * (vibration_rate(X[:, 1:-1]) + 0.5 * vibration_rate(X[:, [0, -1]]))
     return X, extra, vib, Xv, np.array(S).ravel()
+
+
+@dataclass
+class _Residuals:
+    """The equations of motion at K collocation points: the points' arguments z = (q, qd,
+    qdd, tau) as columns of Z (linear in the NLP variables), the row scaling and the
+    constraint ``vec(diag(scale) r(Z)) == 0`` that Opti holds."""
+
+    model: object
+    Z: ca.MX
+    scale: np.ndarray
+    constraint: ca.MX
+    raw: ca.MX  # r(Z), unscaled
+
+
+# Compiling the per-point derivatives of the spherical arm takes about 2 min once (then cached)
+# and makes them about 2x faster than CasADi's VM: worth it from about 100 collocation points.
+COMPILE_FROM_POINTS = 100
+
+
+def _point_derivatives(m, compiled):
+    """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit equations, as SX
+    Functions of (z, mu, p) with common subexpressions eliminated (compiled if asked and a
+    compiler exists; one library per model structure, every parameter value shares it)."""
+    cache = m.dynamics.cache
+    key = ("point_derivatives", compiled)
+    if key in cache:
+        return cache[key]
+    s = m.dynamics.symbols
+    n = m.nq
+    z = ca.vertcat(s["q"], s["qd"], s["qdd"], s["tau"])
+    r = m.dynamics.parametric["implicit"](s["q"], s["qd"], s["qdd"], s["tau"], s["p"])
+    mu = ca.SX.sym("mu", n)
+    H = ca.hessian(ca.dot(mu, r), z)[0]
+    jac = ca.Function(f"{m.name}_point_jac", [z, s["p"]], [ca.jacobian(r, z)], ["z", "p"],
+                      ["J"], {"cse": True})
+    hess = ca.Function(f"{m.name}_point_hess", [z, mu, s["p"]], [ca.tril2symm(ca.tril(H))],
+                       ["z", "mu", "p"], ["H"], {"cse": True})
+    cache[key] = (compile_function(jac), compile_function(hess)) if compiled else (jac, hess)
+    return cache[key]
+
+
+def _pointwise_derivatives(opti, heavy):
+    """IPOPT's constraint Jacobian and Lagrangian Hessian with the equations of motion
+    differentiated point by point.
+
+    CasADi's own derivatives of the mapped residual run forward-over-reverse sweeps on its
+    virtual machine, about 12 ms per point for the Hessian of the spherical arm; the symbolic
+    per-point Hessian (CSE, structural zeros) takes about 1.6 ms, and less compiled. The
+    points' arguments are linear in the NLP variables, z = E x (E constant), so the
+    residuals contribute E^T blockdiag(H_k) E to the Hessian and blockdiag(J_k) E to the
+    Jacobian; CasADi differentiates everything else (collocation equations, bounds,
+    objective) as usual.
+    """
+    x, g, lam_g = opti.x, opti.g, opti.lam_g
+    ng = g.shape[0]
+    lam_f = ca.MX.sym("lam_f")
+    index_of = ca.Function("index_of", [lam_g], [ca.vertcat(*[ca.vec(opti.dual(b.constraint))
+                                                              for b in heavy])])
+    res_rows = np.array(index_of(np.arange(ng, dtype=float))).ravel().astype(int)
+    other = np.setdiff1d(np.arange(ng), res_rows)
+    # the other rows, with the residuals cut out of the graph so that differentiating them
+    # does not sweep through the residuals again
+    g_other = ca.graph_substitute(g, [b.raw for b in heavy],
+                                  [ca.MX.zeros(b.raw.sparsity()) for b in heavy])[other.tolist()]
+    J_other = ca.jacobian(g_other, x)
+    H_other = ca.hessian(lam_f * opti.f + ca.dot(lam_g[other.tolist()], g_other), x)[0]
+    jac_rows = [_select(other, ng).T @ J_other]
+    hess = [H_other]
+    start = 0
+    compiled = sum(b.Z.shape[1] for b in heavy) >= COMPILE_FROM_POINTS
+    for b in heavy:
+        jac_pt, hess_pt = _point_derivatives(b.model, compiled)
+        nz, K = b.Z.shape
+        n = b.model.nq
+        E = ca.evalf(ca.jacobian(ca.vec(b.Z), x))  # constant: z is linear in x
+        p = ca.repmat(ca.DM(b.model.dynamics.parameter_values), 1, K)
+        rows = res_rows[start:start + n * K]
+        start += n * K
+        scale = np.tile(b.scale, K)
+        mu = ca.reshape(scale * lam_g[rows.tolist()], n, K)
+        Js = jac_pt.map(K)(b.Z, p)
+        Hs = hess_pt.map(K)(b.Z, mu, p)
+        Jb = ca.diagcat(*ca.horzsplit(Js, nz))
+        Hb = ca.diagcat(*ca.horzsplit(Hs, nz))
+        jac_rows.append(_select(rows, ng).T @ (ca.diag(ca.DM(scale)) @ (Jb @ E)))
+        hess.append(E.T @ Hb @ E)
+    J = sum(jac_rows[1:], jac_rows[0])
+    H = ca.triu(sum(hess[1:], hess[0]))
+    p = opti.p
+    return {"jac_g": ca.Function("jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
+            "hess_lag": ca.Function("hess_lag", [x, p, lam_f, lam_g], [H],
+                                    ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])}
+
+
+def _select(rows, n):
+    """The constant 0/1 matrix picking ``rows`` out of n."""
+    S = ca.DM(ca.Sparsity.triplet(len(rows), n, list(range(len(rows))), [int(r) for r in rows]),
+              1.0)
+    return S
 
 
 def replay(model, traj, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
