@@ -11,7 +11,8 @@ apart from its transcription into a nonlinear program, as rockit separates them:
 
 CasADi Opti builds the NLP and IPOPT solves it. Start and end are static equilibria of the
 flexible model under gravity (the sagged shape) at rest; after T the input holds the arm
-there. Every solution should be replayed (``replay``) with CVODES before it is trusted.
+there. Every solution should be checked by ``flexarm.verify`` (a CVODES replay) before it
+is trusted.
 """
 
 import time
@@ -23,10 +24,10 @@ import numpy as np
 from .errors import FlexarmError
 from .linearize import static_input
 from .codegen import compile_function
-from .simulate import _fast_functions, _tip_index, tip_deformation
+from .simulate import _fast_functions, _tip_index
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
-           "Trajectory", "OptimizationError", "replay"]
+           "Trajectory", "OptimizationError"]
 
 
 class OptimizationError(FlexarmError):
@@ -85,7 +86,12 @@ class Trajectory:
     objective: float
     stats: dict = field(default_factory=dict)
     models: list = field(default_factory=list)
-    target_q: np.ndarray = None  # the static equilibrium the manoeuvre ends in (first model)
+    targets: list = field(default_factory=list)  # per model: the static equilibrium at the end
+
+    @property
+    def target_q(self):
+        """The static equilibrium the manoeuvre ends in (the first model's)."""
+        return self.targets[0]
 
     def input_at(self, t):
         """The input at time t (piecewise constant; the holding input after T)."""
@@ -232,7 +238,7 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         iterations=int(stats.get("iter_count", -1)), objective=float(getter(J)),
         stats={k: stats[k] for k in stats
                if k in ("return_status", "iter_count", "success") or k.startswith("t_wall_nlp")},
-        models=[m.name for m in models], target_q=trajectories[0][3])
+        models=[m.name for m in models], targets=[tr[3] for tr in trajectories])
 
 
 def _explain(status):
@@ -439,55 +445,3 @@ def _select(rows, n):
     S = ca.DM(ca.Sparsity.triplet(len(rows), n, list(range(len(rows))), [int(r) for r in rows]),
               1.0)
     return S
-
-
-def replay(model, traj, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
-    """Replay an optimised input open loop with CVODES (tight tolerances), then hold the final
-    input for ``hold`` seconds.
-
-    Returns
-    -------
-    dict
-        ``t``, ``q``, ``qd``, ``tip`` (u, v, phi) of the replay; ``residual_tip``: the largest
-        |tip - tip of the static equilibrium| after T; ``grid_error``: the largest difference
-        between the replay and the NLP's states at the interval ends, per coordinate group
-        (joints, modes); ``end_error``: the replay's distance from the target equilibrium at T.
-    """
-    n = model.nq
-    fun, _ = _fast_functions(model, "cvodes")
-    x = ca.MX.sym("x", 2 * n)
-    u = ca.MX.sym("u", model.ntau)
-    p = ca.DM(model.dynamics.parameter_values)
-    N = traj.tau.shape[0]
-    h = traj.T / N
-    opts = {"abstol": atol, "reltol": rtol, "max_num_steps": 200000}
-    dae = {"x": x, "p": u, "ode": fun(x, u, p)}
-    step = ca.integrator("replay", "cvodes", dae, 0.0, list(np.linspace(h / substeps, h, substeps)), opts)
-    q_nlp = traj.q if not isinstance(traj.q, list) else traj.q[0]
-    qd_nlp = traj.qd if not isinstance(traj.qd, list) else traj.qd[0]
-    state = np.concatenate([q_nlp[0], qd_nlp[0]])
-    states, times, grid = [state], [0.0], [state]
-    for k in range(N):
-        out = np.array(step(x0=state, p=traj.tau[k])["xf"]).T
-        states.extend(out)
-        times.extend(k * h + np.linspace(h / substeps, h, substeps))
-        state = out[-1]
-        grid.append(state)
-    steps_hold = max(1, int(round(hold / (h / substeps))))
-    held = ca.integrator("hold", "cvodes", dae, 0.0, list(np.linspace(hold / steps_hold, hold, steps_hold)), opts)
-    after = np.array(held(x0=state, p=traj.tau_hold)["xf"]).T
-    states.extend(after)
-    times.extend(traj.T + np.linspace(hold / steps_hold, hold, steps_hold))
-    X = np.array(states)
-    t = np.array(times)
-    tip = tip_deformation(model, X[:, :n].T)
-    static = tip_deformation(model, traj.target_q)
-    late = t > traj.T
-    residual = {k: float(np.max(np.abs(tip[k][late] - static[k]))) for k in tip}
-    G = np.array(grid)
-    nj = model.ntau
-    grid_error = {"joints": float(np.max(np.abs(G[:, :nj] - q_nlp[:, :nj]))),
-                  "modes": float(np.max(np.abs(G[:, nj:n] - q_nlp[:, nj:])))}
-    end_error = float(np.max(np.abs(G[-1, :n] - traj.target_q)))
-    return {"t": t, "q": X[:, :n], "qd": X[:, n:], "tip": tip, "residual_tip": residual,
-            "grid_error": grid_error, "end_error": end_error}

@@ -5,7 +5,8 @@ import pytest
 
 from flexarm import load_model
 from flexarm.optimize import (Collocation, Limits, MultipleShooting, Objective, OptimizationError,
-                              optimize_ptp, replay)
+                              optimize_ptp)
+from flexarm.verify import replay
 
 START, TARGET = [0.0, 0.0, 0.2], [np.pi / 4, np.pi / 6, 0.4]
 
@@ -62,7 +63,7 @@ def test_the_replay_disagreement_falls_as_the_grid_is_refined(small):
                         objective=Objective(effort=1.0, vibration=0.0))
     assert fine.status == "ok", fine.message
     rep_fine = replay(model, fine)
-    for key in ("joints", "modes"):
+    for key in ("joints", "u", "v", "phi"):
         assert rep_fine["grid_error"][key] < 0.5 * rep["grid_error"][key], key
 
 
