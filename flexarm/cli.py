@@ -182,6 +182,92 @@ def cmd_sweep(args):
     return 0
 
 
+def _weights(items):
+    from dataclasses import fields
+
+    from .optimize import Objective
+
+    names = [f.name for f in fields(Objective)]
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            raise FlexarmError(f"--objective takes NAME=WEIGHT with NAME one of {', '.join(names)}, "
+                               f"got {item!r}.")
+        try:
+            w = float(value)
+        except ValueError:
+            raise FlexarmError(f"--objective {key} must be a number, got {value!r}.") from None
+        if not (np.isfinite(w) and w >= 0):
+            raise FlexarmError(f"--objective {key} must be a finite number >= 0, got {value}.")
+        out[key] = w
+    return Objective(**out)
+
+
+def _positive_list(values, what, n):
+    if values is None:
+        return None
+    arr = np.asarray(values, dtype=float)
+    if arr.size != n or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise FlexarmError(f"{what} needs {n} positive numbers, got {values}.")
+    return tuple(arr.tolist())
+
+
+def cmd_optimize(args):
+    from .io import ensure_dir
+    from .optimal_ptp import run_optimal_ptp, write_results
+    from .optimize import Limits
+
+    overrides = _overrides(args)
+    offsets = [_finite_list(o, "--offset") for o in (args.offset or [])]
+    cases = None
+    if len(offsets) == 1:
+        overrides["payload.offset"] = offsets[0]
+    elif offsets:
+        cases = [{"payload.offset": o} for o in offsets]
+    if args.T == "free":
+        T = None
+    else:
+        try:
+            T = float(args.T)
+        except ValueError:
+            raise FlexarmError(f"--T takes seconds or 'free', got {args.T!r}.") from None
+        if not (np.isfinite(T) and T > 0):
+            raise FlexarmError(f"--T must be a positive number of seconds, got {args.T}.")
+    if args.N < 2:
+        raise FlexarmError(f"--N must be at least 2 intervals, got {args.N}.")
+    objective = _weights(args.objective)
+    if T is None and objective.time == 0:
+        raise FlexarmError("a free horizon (--T free) needs a time weight, e.g. --objective time=1.")
+    limits = Limits()
+    for name, key in (("tau", "tau_max"), ("rate", "rate_max")):
+        value = _positive_list(getattr(args, key), f"--{key.replace('_', '-')}", len(limits.tau))
+        if value is not None:
+            setattr(limits, name, value)
+    if args.tip_max is not None:
+        limits.tip = _positive_list([args.tip_max], "--tip-max", 1)[0]
+    if not (np.isfinite(args.hold) and args.hold > 0):
+        raise FlexarmError(f"--hold must be a positive number of seconds, got {args.hold}.")
+    out = ensure_dir(args.out)  # before the long solve: an unwritable folder fails now
+    result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
+                             objective=objective, limits=limits, cases=cases, robust=args.robust,
+                             hold=args.hold, progress=not args.json)
+    files = write_results(result, out)
+    s = result.summary
+    keys = ("status", "message", "T", "N", "solve_s", "nlp_iterations", "residual_tip",
+            "lqi_residual_tip", "tracking_residual_tip", "improvement", "peak_tip",
+            "lqi_peak_tip", "peak_tau", "lqi_peak_tau")
+    if args.json:
+        _print_json({k: s[k] for k in keys} | {"out": str(out), "files": files})
+    else:
+        print(f"{s['model']}: {s['status']} ({s['message']}); IPOPT {s['nlp_iterations']} "
+              f"iterations in {s['solve_s']:.1f} s; results in {out}")
+        for k in ("residual_tip", "lqi_residual_tip"):
+            v = s[k]
+            print(f"  {k}: u = {v['u']:.3e} m, v = {v['v']:.3e} m, phi = {v['phi']:.3e} rad")
+    return 0 if s["status"] == "ok" else 1
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="flexarm",
@@ -240,6 +326,38 @@ def build_parser():
     p.add_argument("--out", default="results/sweep")
     p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
     p.set_defaults(func=cmd_sweep)
+    p = sub.add_parser(
+        "optimize", help="optimise a PTP manoeuvre on the flexible model, verified by replay",
+        description="Optimise the joint inputs of the controller file's PTP manoeuvre on the full "
+                    "flexible model (Radau collocation, IPOPT), replay them with CVODES open loop "
+                    "and under LQI tracking, and compare with the LQI step of equal duration. "
+                    "Writes trajectory.npz (best_iterate.npz when the result does not stand), "
+                    "summary.json, comparison.md, tip.png and joints.png into --out.")
+    _add_model_args(p)
+    p.add_argument("--controller", default="lqi_paper",
+                   help="controller TOML (start, target and the LQI weights; default: lqi_paper)")
+    p.add_argument("--T", default="1.5", metavar="S",
+                   help="manoeuvre time, s, or 'free' (needs --objective time=W; default 1.5)")
+    p.add_argument("--N", type=int, default=100, help="input intervals (default 100)")
+    p.add_argument("--objective", nargs="+", metavar="NAME=WEIGHT",
+                   help="weights: effort (default 1e-3), vibration (1e3), time (0), "
+                        "twist_length (0.1 m)")
+    p.add_argument("--offset", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
+                   help="payload mass centre in frame {4}, m; repeat for a robust design over "
+                        "several offsets")
+    p.add_argument("--robust", choices=("mean", "worst"), default="mean",
+                   help="robust vibration term over the offsets (default mean)")
+    p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
+                   help="input bounds per joint (default 400 N m, 400 N m, 600 N)")
+    p.add_argument("--rate-max", type=float, nargs="+", metavar="RATE",
+                   help="joint rate bounds (default 3 rad/s, 3 rad/s, 1.5 m/s)")
+    p.add_argument("--tip-max", type=float, metavar="M", help="bound on |u|, |v| at the tip, m")
+    p.add_argument("--hold", type=float, default=1.0,
+                   help="seconds simulated after T to measure the residual (default 1)")
+    p.add_argument("--out", default="results/optimize",
+                   help="output folder (default: results/optimize)")
+    p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
+    p.set_defaults(func=cmd_optimize)
     p = sub.add_parser("demo", help="draw the arm's flexible and rigid shapes (PNG)")
     _add_model_args(p)
     p.add_argument("--out", default="results", help="output folder (default: results)")

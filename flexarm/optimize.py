@@ -15,8 +15,10 @@ there. Every solution should be checked by ``flexarm.verify`` (a CVODES replay) 
 is trusted.
 """
 
+import json
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -24,6 +26,7 @@ import numpy as np
 from .errors import FlexarmError
 from .linearize import static_input
 from .codegen import compile_function
+from .io import atomic_path
 from .simulate import _fast_functions, _tip_index
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
@@ -59,13 +62,24 @@ class Objective:
 
 @dataclass
 class Collocation:
+    """Direct collocation: ``degree`` points per interval, ``"radau"`` or ``"legendre"``."""
+
     degree: int = 3
-    scheme: str = "radau"  # "radau" | "legendre"
+    scheme: str = "radau"
+
+    def __post_init__(self):
+        if self.scheme not in ("radau", "legendre"):
+            raise OptimizationError(f"the collocation scheme must be 'radau' or 'legendre', "
+                                    f"not {self.scheme!r}.")
+        if int(self.degree) != self.degree or not 1 <= self.degree <= 9:
+            raise OptimizationError(f"the collocation degree must be 1 to 9, got {self.degree}.")
 
 
 @dataclass
 class MultipleShooting:
-    steps: int = 2  # Radau finite elements per interval (degree 3)
+    """Multiple shooting: each interval integrated by ``steps`` Radau finite elements."""
+
+    steps: int = 2
 
 
 @dataclass
@@ -92,6 +106,37 @@ class Trajectory:
     def target_q(self):
         """The static equilibrium the manoeuvre ends in (the first model's)."""
         return self.targets[0]
+
+    metadata: dict = field(default_factory=dict)
+
+    def save(self, path):
+        """Write NPZ (arrays, and a JSON ``metadata`` string with the status, solver
+        statistics and whatever ``metadata`` holds: parameters, limits, versions), atomically."""
+        robust = isinstance(self.q, list)
+        meta = dict(self.metadata, status=self.status, message=self.message, T=self.T,
+                    solve_s=self.solve_s, iterations=self.iterations, objective=self.objective,
+                    stats=self.stats, models=self.models, robust=robust)
+        arrays = {"t": self.t, "tau": self.tau, "tau_hold": self.tau_hold,
+                  "q": np.array(self.q), "qd": np.array(self.qd), "targets": np.array(self.targets)}
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, metadata=np.array(json.dumps(meta, default=float)),
+                                    **arrays)
+        return Path(path)
+
+    @staticmethod
+    def load(path):
+        """Read a file written by :meth:`save`."""
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["metadata"]))
+            q, qd = data["q"], data["qd"]
+            if meta.get("robust"):
+                q, qd = list(q), list(qd)
+            keys = ("status", "message", "T", "solve_s", "iterations", "objective", "stats",
+                    "models")
+            return Trajectory(t=data["t"], q=q, qd=qd, tau=data["tau"], tau_hold=data["tau_hold"],
+                              targets=list(data["targets"]), metadata=meta,
+                              **{k: meta[k] for k in keys})
 
     def input_at(self, t):
         """The input at time t (piecewise constant; the holding input after T)."""
@@ -128,8 +173,8 @@ def _collocation_coefficients(d, scheme):
 
 
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
-                 transcription=None, models=None, robust="mean", ipopt_options=None,
-                 derivatives="pointwise", verbose=False):
+                 transcription="collocation", cases=None, models=None, robust="mean",
+                 ipopt_options=None, derivatives="pointwise", progress=False, verbose=False):
     """Optimise the joint inputs of a rest-to-rest manoeuvre on the full flexible model.
 
     Parameters
@@ -143,11 +188,25 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         Intervals of piecewise-constant input.
     objective : Objective, optional
     limits : Limits, optional
-    transcription : Collocation or MultipleShooting, optional
-        Default ``Collocation(3, "radau")``.
+    transcription : "collocation", "multiple_shooting", Collocation or MultipleShooting
+        ``"collocation"`` is ``Collocation(3, "radau")``; ``"multiple_shooting"`` is
+        ``MultipleShooting()``.
+    cases : list of dict, optional
+        Robust design: one input history for copies of ``model`` with these overrides each,
+        given as for :func:`flexarm.sweep` (e.g. ``[{"payload.offset": [0, -0.07, 0]}, ...]``).
     models : list of Model, optional
-        Robust design: one input history for all these models (e.g. payload offsets); the
-        vibration term is their mean (``robust="mean"``) or their worst (``"worst"``).
+        The same with the models given directly (``cases`` and ``models`` exclusive).
+    robust : {"mean", "worst"}
+        The vibration term of a robust design: the mean over the models, or the worst (as an
+        epigraph variable, which keeps the NLP smooth).
+    ipopt_options : dict, optional
+        Passed to IPOPT through CasADi (e.g. ``{"ipopt.max_iter": 200}``).
+    derivatives : {"pointwise", "casadi"}
+        ``"pointwise"`` (default) gives IPOPT the equations' Jacobian and Hessian assembled from
+        symbolic per-point derivatives, about 7x cheaper than CasADi's own sweeps on the
+        mapped residual; ``"casadi"`` leaves them to CasADi (same values, a check).
+    progress : bool
+        Show IPOPT's iterations as a progress bar (tqdm).
 
     Returns
     -------
@@ -155,8 +214,18 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     """
     objective = objective or Objective()
     limits = limits or Limits()
-    transcription = transcription or Collocation()
+    transcription = _transcription(transcription)
+    if cases is not None and models is not None:
+        raise OptimizationError("give the robust design's cases or its models, not both.")
+    if cases is not None:
+        models = [model.with_overrides(c) for c in cases]
     models = list(models) if models else [model]
+    if robust not in ("mean", "worst"):
+        raise OptimizationError(f"robust must be 'mean' or 'worst', not {robust!r}.")
+    if derivatives not in ("pointwise", "casadi"):
+        raise OptimizationError(f"derivatives must be 'pointwise' or 'casadi', not {derivatives!r}.")
+    if T is not None and not (np.isfinite(T) and T > 0):
+        raise OptimizationError(f"the horizon T must be a positive number of seconds, got {T}.")
     nj = model.ntau
     start, target = np.asarray(start, float), np.asarray(target, float)
     if start.size != nj or target.size != nj:
@@ -200,7 +269,12 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
             opti.set_initial(Xk, np.repeat(np.vstack([guess[:, :-1], np.zeros((m.nq, N))]),
                                            shape, axis=1) / Sv[:, None])
         opti.set_initial(U, np.outer(tau0, 1 - smooth[:-1]) + np.outer(tauT, smooth[:-1]))
-    vib = ca.mmax(ca.vertcat(*vib_terms)) if robust == "worst" else sum(vib_terms) / len(vib_terms)
+    if robust == "worst" and len(vib_terms) > 1:
+        vib = opti.variable()  # epigraph of the worst vibration
+        opti.subject_to(ca.vertcat(*vib_terms) <= vib)
+        opti.set_initial(vib, 0.0)
+    else:
+        vib = sum(vib_terms) / len(vib_terms)
     J = objective.effort * effort + objective.vibration * vib
     if free_T:
         J = J + objective.time * Tv
@@ -211,6 +285,13 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         options.update(_pointwise_derivatives(opti, heavy))
     options.update(ipopt_options or {})
     opti.solver("ipopt", options)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="IPOPT iterations", unit=" it", leave=False)
+
+        opti.callback(lambda i: bar.update(1))
     t0 = time.perf_counter()
     try:
         sol = opti.solve()
@@ -218,6 +299,9 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     except RuntimeError:
         ok, getter = False, opti.debug.value
     solve_s = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+        opti.callback()
     stats = opti.stats()
     converged = ok and stats.get("return_status") == "Solve_Succeeded"
     status = "ok" if converged else "not_converged"
@@ -239,6 +323,16 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         stats={k: stats[k] for k in stats
                if k in ("return_status", "iter_count", "success") or k.startswith("t_wall_nlp")},
         models=[m.name for m in models], targets=[tr[3] for tr in trajectories])
+
+
+def _transcription(tr):
+    if isinstance(tr, (Collocation, MultipleShooting)):
+        return tr
+    named = {"collocation": Collocation, "multiple_shooting": MultipleShooting}
+    if tr not in named:
+        raise OptimizationError(f"transcription must be 'collocation' or 'multiple_shooting' "
+                                f"(or a Collocation / MultipleShooting), not {tr!r}.")
+    return named[tr]()
 
 
 def _explain(status):

@@ -65,10 +65,17 @@ _TIP_LABELS = {
 }
 
 
-def plot_tip_histories(results, path, title="Tip deformation"):
+def _mark(axes, t):
+    if t is not None:
+        for ax in np.ravel(axes):
+            ax.axvline(t, color="k", lw=0.8, ls=":")
+
+
+def plot_tip_histories(results, path, title="Tip deformation", mark_time=None):
     """Tip v, u, phi against time (the paper's Figs. 7-12), the cases overlaid on equal axes.
 
-    ``results`` maps a label to a SimulationResult.
+    ``results`` maps a label to a SimulationResult (or anything with ``t`` and ``tip``);
+    ``mark_time`` draws a dotted line there (e.g. the end of a manoeuvre).
     """
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for k, (field, (label, unit, scale)) in enumerate(_TIP_LABELS.items()):
@@ -80,14 +87,36 @@ def plot_tip_histories(results, path, title="Tip deformation"):
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t [s]")
+    _mark(axes, mark_time)
     fig.suptitle(title)
     fig.tight_layout()
     _save(fig, path)
     return path
 
 
-def plot_joints_and_inputs(results, path, joint_names=("theta1", "theta2", "r")):
-    """Joint trajectories and inputs of each case."""
+def plot_residuals(results, static, path, T, title="Distance from the static equilibrium"):
+    """|tip - tip at the static equilibrium| against time on a log scale, the cases overlaid:
+    the residual vibration after T that a linear plot cannot show."""
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    for k, (field, (label, unit, scale)) in enumerate(_TIP_LABELS.items()):
+        ax = axes[k]
+        for i, (name, res) in enumerate(results.items()):
+            dist = np.abs(np.asarray(res.tip[field]) - static[field])
+            ax.semilogy(res.t, np.maximum(scale * dist, 1e-12), color=f"C{i}", lw=0.8, label=name)
+        ax.set_ylabel(f"|{field} - static| [{unit}]")
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=8, loc="lower left")
+    axes[-1].set_xlabel("t [s]")
+    _mark(axes, T)
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    return path
+
+
+def plot_joints_and_inputs(results, path, joint_names=("theta1", "theta2", "r"), mark_time=None):
+    """Joint trajectories and inputs of each case (``mark_time`` as for the tip histories)."""
     nj = next(iter(results.values())).tau.shape[1]
     fig, axes = plt.subplots(nj, 2, figsize=(10, 2.6 * nj), sharex=True, squeeze=False)
     for i, (name, res) in enumerate(results.items()):
@@ -106,6 +135,7 @@ def plot_joints_and_inputs(results, path, joint_names=("theta1", "theta2", "r"))
     axes[0, 1].set_title("inputs", fontsize=9)
     axes[-1, 0].set_xlabel("t [s]")
     axes[-1, 1].set_xlabel("t [s]")
+    _mark(axes, mark_time)
     fig.tight_layout()
     _save(fig, path)
     return path
