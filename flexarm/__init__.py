@@ -8,6 +8,7 @@ from .errors import FlexarmError, ModelFileError, OverrideError, StateError
 from .linearize import linearize
 from .lqi import LQIController, load_controller, lqi
 from .model import Model, load_model
+from .optimize import Limits, Objective, Trajectory, optimize_ptp
 from .simulate import SimulationResult, simulate
 from .sweep import cases_from_csv, grid_cases, sweep
 
@@ -16,12 +17,17 @@ __version__ = "0.1.0"
 __all__ = [
     "FlexarmError",
     "LQIController",
+    "Limits",
+    "Objective",
+    "Trajectory",
     "SimulationResult",
     "cases_from_csv",
     "grid_cases",
     "linearize",
     "load_controller",
     "lqi",
+    "optimize_ptp",
+
     "simulate",
     "sweep",
     "Model",

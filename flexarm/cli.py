@@ -340,8 +340,8 @@ def build_parser():
                    help="manoeuvre time, s, or 'free' (needs --objective time=W; default 1.5)")
     p.add_argument("--N", type=int, default=100, help="input intervals (default 100)")
     p.add_argument("--objective", nargs="+", metavar="NAME=WEIGHT",
-                   help="weights: effort (default 1e-3), vibration (1e3), time (0), "
-                        "twist_length (0.1 m)")
+                   help="weights: effort (default 1e-3), vibration (1e3), smoothness (3), "
+                        "time (0), twist_length (0.1 m)")
     p.add_argument("--offset", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m; repeat for a robust design over "
                         "several offsets")

@@ -52,12 +52,24 @@ class Limits:
 class Objective:
     """Weighted sum: effort int |tau / tau_max|^2, residual vibration int (u_dot^2 + v_dot^2 +
     (l_phi phi_dot)^2) of the tip deformation rates (l_phi = 0.1 m turns twist into
-    displacement), and time T."""
+    displacement), smoothness sum |Delta tau / tau_max|^2 / h of the input's steps (including
+    those from the holding input at the start and to it at T), and time T. In a robust design
+    the models after the first (nominal) one, which need not end at rest, add ``terminal``
+    times the energy they still have at T: kinetic energy, and the strain energy of the
+    modes about their static equilibrium at the target.
+
+    The smoothness term keeps the piecewise-constant input from exciting modes the collocation
+    grid cannot resolve (whose ringing the NLP would not see and the replay would). On the
+    paper's PTP (N = 100) weights 0, 0.3, 1 and 3 gave residuals 1.2x, 2.9x, 20x and 118x (u)
+    smaller than the LQI step's, and IPOPT converged in 93, 9, 15 and 12 iterations: 3 is the
+    default."""
 
     effort: float = 1e-3
     vibration: float = 1e3
     time: float = 0.0
     twist_length: float = 0.1
+    smoothness: float = 3.0
+    terminal: float = 1e3  # per joule left at T in a robust design's further models
 
 
 @dataclass
@@ -174,7 +186,8 @@ def _collocation_coefficients(d, scheme):
 
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                  transcription="collocation", cases=None, models=None, robust="mean",
-                 ipopt_options=None, derivatives="pointwise", progress=False, verbose=False):
+                 ipopt_options=None, derivatives="pointwise", warm_start=None, progress=False,
+                 verbose=False):
     """Optimise the joint inputs of a rest-to-rest manoeuvre on the full flexible model.
 
     Parameters
@@ -198,13 +211,17 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         The same with the models given directly (``cases`` and ``models`` exclusive).
     robust : {"mean", "worst"}
         The vibration term of a robust design: the mean over the models, or the worst (as an
-        epigraph variable, which keeps the NLP smooth).
+        epigraph variable, which keeps the NLP smooth). The first model ends at rest at the
+        target; the others add ``objective.terminal`` times their energy left at T.
     ipopt_options : dict, optional
         Passed to IPOPT through CasADi (e.g. ``{"ipopt.max_iter": 200}``).
     derivatives : {"pointwise", "casadi"}
         ``"pointwise"`` (default) gives IPOPT the equations' Jacobian and Hessian assembled from
         symbolic per-point derivatives, about 7x cheaper than CasADi's own sweeps on the
         mapped residual; ``"casadi"`` leaves them to CasADi (same values, a check).
+    warm_start : Trajectory, optional
+        An earlier solution of the same problem (e.g. on a coarser grid) as the initial guess,
+        interpolated onto this grid; by default a smooth rest-to-rest path.
     progress : bool
         Show IPOPT's iterations as a progress bar (tqdm).
 
@@ -238,13 +255,21 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                 raise OptimizationError(
                     f"the {name} {model.chain.joints[j].name} = {v:g} m is outside the stroke "
                     f"with its margin [{limits.stroke_margin:g}, {L - limits.stroke_margin:g}] m.")
+    needed = 2 * model.nq - (1 if T is None else 0)
+    if nj * N < needed:
+        raise OptimizationError(
+            f"too few intervals: reaching rest at the target fixes {needed} end values "
+            f"(2 x {model.nq} coordinates), which {N} intervals of {nj} inputs cannot meet; use "
+            f"N >= {int(np.ceil(needed / nj))}.")
     tau_max = np.asarray(limits.tau, float)
     opti = ca.Opti()
     free_T = T is None
     Tv = opti.variable() if free_T else T
+    T0 = T  # the horizon of the initial guess
     if free_T:
         opti.subject_to(opti.bounded(limits.T[0], Tv, limits.T[1]))
-        opti.set_initial(Tv, 0.5 * (limits.T[0] + limits.T[1]))
+        T0 = warm_start.T if isinstance(warm_start, Trajectory) else 0.5 * sum(limits.T)
+        opti.set_initial(Tv, T0)
     h = Tv / N
     U = opti.variable(nj, N)
     opti.subject_to(opti.bounded(-tau_max[:, None] @ np.ones((1, N)), U,
@@ -254,21 +279,21 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     for m in models:
         q0, tau0 = _rest_state(m, start)
         qT, tauT = _rest_state(m, target)
-        X, Xs, vib, Xv, Sv = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits,
-                                           heavy)
+        X, vib, guess_vars = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits,
+                                         heavy if derivatives == "pointwise" else None,
+                                         rest=np.array([q0, qT]))
         opti.subject_to(X[:, 0] == np.concatenate([q0, np.zeros(m.nq)]))
-        opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
-        trajectories.append((m, X, q0, qT, tau0, tauT, Xs))
+        if not trajectories:
+            opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
+        else:
+            # one input cannot bring two arms of different inertia to rest at the same joint
+            # values (J1 qdd = J2 qdd' = tau has no common solution), so only the first
+            # (nominal) model must end at rest; the others pay for what is left at T
+            vib = vib + objective.terminal * _energy_left(m, X[:, -1], qT)
+        trajectories.append((m, X, q0, qT, tau0, tauT))
         vib_terms.append(vib)
-        # the initial guess: a smooth path from one static equilibrium to the other, at rest
-        s = np.linspace(0, 1, N + 1)
-        smooth = 3 * s**2 - 2 * s**3
-        guess = q0[:, None] + (qT - q0)[:, None] * smooth[None, :]
-        opti.set_initial(Xv, np.vstack([guess, np.zeros((m.nq, N + 1))]) / Sv[:, None])
-        for Xk, shape in Xs:  # collocation states: the guess held over each interval
-            opti.set_initial(Xk, np.repeat(np.vstack([guess[:, :-1], np.zeros((m.nq, N))]),
-                                           shape, axis=1) / Sv[:, None])
-        opti.set_initial(U, np.outer(tau0, 1 - smooth[:-1]) + np.outer(tauT, smooth[:-1]))
+        _set_initial(opti, guess_vars, U, N, T0, _guess(m, warm_start, len(trajectories) - 1,
+                                                     q0, qT, tau0, tauT, T0, N))
     if robust == "worst" and len(vib_terms) > 1:
         vib = opti.variable()  # epigraph of the worst vibration
         opti.subject_to(ca.vertcat(*vib_terms) <= vib)
@@ -276,10 +301,14 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     else:
         vib = sum(vib_terms) / len(vib_terms)
     J = objective.effort * effort + objective.vibration * vib
+    if objective.smoothness:
+        m0 = trajectories[0]
+        steps = ca.horzcat(U[:, 0] - m0[4], ca.diff(U, 1, 1), m0[5] - U[:, -1])
+        J = J + objective.smoothness * ca.sumsqr(steps / tau_max[:, None]) / h
     if free_T:
         J = J + objective.time * Tv
     opti.minimize(J)
-    options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-8, "ipopt.print_level": 5 if verbose else 0,
+    options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6, "ipopt.print_level": 5 if verbose else 0,
                "print_time": False, "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
     if heavy and derivatives == "pointwise":
         options.update(_pointwise_derivatives(opti, heavy))
@@ -320,9 +349,92 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         qd=qds[0] if len(qds) == 1 else qds, tau=np.array(getter(U)).T.reshape(N, nj),
         tau_hold=tauT, T=Tval, status=status, message=message, solve_s=solve_s,
         iterations=int(stats.get("iter_count", -1)), objective=float(getter(J)),
-        stats={k: stats[k] for k in stats
-               if k in ("return_status", "iter_count", "success") or k.startswith("t_wall_nlp")},
+        stats={k: stats[k] for k in stats if k in ("return_status", "iter_count", "success")
+               or k.startswith(("t_wall_nlp", "n_call_nlp"))},
         models=[m.name for m in models], targets=[tr[3] for tr in trajectories])
+
+
+def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
+    """The initial guess ``at(t, k)``: (q, qd, qdd, tau) at times t in intervals k (arrays
+    n x len(t)).
+
+    Without a warm start: the quasi-static motion of :func:`_quasi_static_guess`. With one (an
+    earlier solution, typically on a coarser grid): its states interpolated linearly in
+    (rescaled) time, the accelerations their slopes, its inputs as they were."""
+    if warm == "quasi_static":
+        return _quasi_static_guess(m, q0, qT, T0, N)
+    if warm is None or warm == "rest":
+        def at(t, k):
+            s = np.asarray(k, float) / N
+            dq = (qT - q0)[:, None]
+            zero = np.zeros((m.nq, s.size))
+            return (q0[:, None] + dq * (3 * s**2 - 2 * s**3), zero, zero,
+                    np.outer(tau0, 1 - (3 * s**2 - 2 * s**3)) + np.outer(tauT, 3 * s**2 - 2 * s**3))
+        return at
+    q_w = warm.q[index] if isinstance(warm.q, list) else warm.q
+    qd_w = warm.qd[index] if isinstance(warm.qd, list) else warm.qd
+    if q_w.shape[1] != m.nq:
+        raise OptimizationError(f"the warm start has {q_w.shape[1]} coordinates, the model {m.nq}.")
+    t_w = warm.t
+
+    def at(t, k):
+        tw = np.asarray(t) * warm.T / T0
+        q = np.array([np.interp(tw, t_w, q_w[:, i]) for i in range(m.nq)])
+        qd = np.array([np.interp(tw, t_w, qd_w[:, i]) for i in range(m.nq)])
+        k = np.clip(np.searchsorted(t_w, tw, side="right") - 1, 0, len(t_w) - 2)
+        qdd = ((qd_w[k + 1] - qd_w[k]) / (t_w[k + 1] - t_w[k])[:, None]).T * warm.T / T0
+        tau = np.array([warm.input_at(x) if x < warm.T else warm.tau[-1] for x in tw]).T
+        return q, qd * warm.T / T0, qdd * warm.T / T0, tau
+    return at
+
+
+def _quasi_static_guess(m, q0, qT, T0, N):
+    """Joints along a smoothstep with their own rates and accelerations, the modes in static
+    equilibrium under gravity at each node (interpolated between), and the inputs from the
+    inverse dynamics of that motion: the joint rows of the equations of motion hold exactly,
+    the modal rows up to the inertial loading the quasi-static modes ignore."""
+    nj = m.ntau
+    fi = m.flexible_index
+    nodes = np.linspace(0, T0, N + 1)
+    dq = qT[:nj] - q0[:nj]
+
+    def joints(t):
+        a = np.clip(np.asarray(t) / T0, 0, 1)
+        return (q0[:nj, None] + np.outer(dq, 3 * a**2 - 2 * a**3),
+                np.outer(dq, 6 * a - 6 * a**2) / T0, np.outer(dq, 6 - 12 * a) / T0**2)
+
+    qj, _, _ = joints(nodes)
+    modes = np.array([m.static_equilibrium(np.concatenate([qj[:, k], q0[nj:]]))[fi]
+                      for k in range(N + 1)]).T if fi else np.zeros((0, N + 1))
+    rates = np.gradient(modes, nodes, axis=1) if fi else modes
+    implicit = m.dynamics.parametric["implicit"]
+    p = ca.DM(m.dynamics.parameter_values)
+
+    def at(t, k):
+        t = np.asarray(t, float)
+        q, qd, qdd = (np.zeros((m.nq, t.size)) for _ in range(3))
+        q[:nj], qd[:nj], qdd[:nj] = joints(t)
+        for row, i in enumerate(fi):
+            q[i] = np.interp(t, nodes, modes[row])
+            qd[i] = np.interp(t, nodes, rates[row])
+        r0 = implicit.map(t.size)(q, qd, qdd, np.zeros((nj, t.size)), ca.repmat(p, 1, t.size))
+        return q, qd, qdd, np.array(r0)[:nj]  # r = r0 - B tau with B = [I; 0]
+    return at
+
+
+def _set_initial(opti, guess_vars, U, N, T0, at):
+    h = T0 / N
+    nodes = np.linspace(0, T0, N + 1)
+    Xv, S = guess_vars["nodes"]
+    q, qd, _, _ = at(nodes, np.arange(N + 1))
+    opti.set_initial(Xv, np.vstack([q, qd]) / S[:, None])
+    if "collocation" in guess_vars:
+        Xcv, S, Av, Sa, roots = guess_vars["collocation"]
+        k = np.repeat(np.arange(N), len(roots))
+        q, qd, qdd, _ = at(k * h + np.tile(roots, N) * h, k)
+        opti.set_initial(Xcv, np.vstack([q, qd]) / S[:, None])
+        opti.set_initial(Av, qdd / Sa[:, None])
+    opti.set_initial(U, at(nodes[:-1] + 0.5 * h, np.arange(N))[3])
 
 
 def _transcription(tr):
@@ -347,26 +459,41 @@ def _explain(status):
     return f"{status}: {hints.get(status, 'IPOPT did not converge')}"
 
 
+def _energy_left(m, x_end, q_target):
+    """Kinetic energy at the end state plus the modes' strain energy about the static
+    equilibrium at the target (quadratic, with M and K at that equilibrium), J."""
+    n = m.nq
+    M = np.array(m.dynamics.mass_matrix(q_target))
+    fi = m.flexible_index
+    K = np.array(m.dynamics.stiffness(q_target))[np.ix_(fi, fi)]
+    qd = x_end[n:]
+    dqf = ca.vertcat(*[x_end[i] - q_target[i] for i in fi])
+    return 0.5 * ca.bilin(ca.DM(M), qd, qd) + 0.5 * ca.bilin(ca.DM(K), dqf, dqf)
+
+
 def _tip_rates(m, qd):
     idx = _tip_index(m)
     return [sum(qd[i] for i in idx[k]) if idx[k] else 0 for k in ("u", "v", "phi")]
 
 
-def _scales(m):
+def _scales(m, rest):
+    """Displacement scales: joints 1, modal deflections 1e-2 m, twists 1e-4 rad, or the
+    static deflection at the start or the target where that is larger (an offset payload
+    twists the link by 6e-4 rad at rest)."""
     idx = _tip_index(m)
     qs = np.ones(m.nq)
     qs[m.flexible_index] = 1e-2
     qs[idx["phi"]] = 1e-4
-    return qs
+    return np.maximum(qs, np.max(np.abs(rest), axis=0))
 
 
-def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy):
+def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
     n, nj = m.nq, m.ntau
     p = ca.DM(m.dynamics.parameter_values)
     # variables scaled to order one: joints 1, modal deflections 1e-2 m, twists 1e-4 rad (the
     # torsion of the centred payload is that small and makes the NLP ill-conditioned unscaled);
     # rates x10 and accelerations x100 of those
-    qs = _scales(m)
+    qs = _scales(m, rest)
     S = ca.DM(np.concatenate([qs, 10 * qs]))
     Xv = opti.variable(2 * n, N + 1)
     X = ca.repmat(S, 1, N + 1) * Xv
@@ -390,24 +517,32 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy):
         return ca.sumsqr(u) + ca.sumsqr(v) + objective.twist_length**2 * ca.sumsqr(phi)
 
     path_constraints(X)
-    extra = []
+    guess_vars = {"nodes": (Xv, np.array(S).ravel())}
     if isinstance(tr, Collocation):
         d = tr.degree
         _, C, D, B = _collocation_coefficients(d, tr.scheme)
         Xcv = opti.variable(2 * n, N * d)
         Xc = ca.repmat(S, 1, N * d) * Xcv
-        A = ca.repmat(ca.DM(100 * qs), 1, N * d) * opti.variable(n, N * d)
-        extra = [(Xcv, d)]
-        implicit = _fast_functions(m, "idas")[0].map(N * d)
+        Av = opti.variable(n, N * d)
+        A = ca.repmat(ca.DM(100 * qs), 1, N * d) * Av
+        roots = _collocation_coefficients(d, tr.scheme)[0][1:]
+        guess_vars["collocation"] = (Xcv, np.array(S).ravel(), Av, 100 * qs, roots)
+        # the compiled residual when IPOPT gets the point-by-point derivatives (its values only
+        # are used); CasADi's own AD needs the symbolic one (the compiled one has no exact AD)
+        implicit = (_fast_functions(m, "idas")[0] if heavy is not None
+                    else m.dynamics.parametric["implicit"]).map(N * d)
         Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
         raw = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
-        # rows scaled to accelerations of order one: 1 / (diag M(q0) * acceleration scale)
-        Mdiag = np.diag(np.array(m.dynamics.mass_matrix(q0)))
-        row_scale = 1.0 / (Mdiag * 100 * qs)
+        # each row scaled so that its largest coefficient of the scaled accelerations is one:
+        # 1 / max_j |M_ij(q0) a_j| with a_j the acceleration scales. (Scaling by the diagonal
+        # alone blew the torsion rows of an offset payload up by 1e8: their inertia is tiny,
+        # their coupling to bending through the payload is not.)
+        Mq0 = np.abs(np.array(m.dynamics.mass_matrix(q0)))
+        row_scale = 1.0 / np.max(Mq0 * (100 * qs)[None, :], axis=1)
         res = ca.diag(ca.DM(row_scale)) @ raw
         constraint = ca.vec(res) == 0
         opti.subject_to(constraint)
-        heavy.append(_Residuals(m, ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc), row_scale,
+        (heavy if heavy is not None else []).append(_Residuals(m, ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc), row_scale,
                                 constraint, raw))
         for k in range(N):
             pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
@@ -438,7 +573,7 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy):
         opti.subject_to(X[:, 1:] == out["xf"])
         # trapezoidal vibration integral on the shooting nodes
         vib = h * (vibration_rate(X[:, 1:-1]) + 0.5 * vibration_rate(X[:, [0, -1]]))
-    return X, extra, vib, Xv, np.array(S).ravel()
+    return X, vib, guess_vars
 
 
 @dataclass

@@ -11,7 +11,7 @@ evidence that the arm will not ring. Here the optimised input is
 the NLP beyond the stated tolerance.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -38,12 +38,21 @@ def _integrator(name, dae, grid, rtol, atol):
     return ca.integrator(name, "cvodes", dae, 0.0, list(grid), opts)
 
 
-def _pick(traj, index):
+def _pick(model, traj, index, own_equilibria):
+    """The NLP's states of model ``index`` and its target; with ``own_equilibria`` the start
+    and the target are instead ``model``'s own static equilibria at the same joint values
+    (to apply an input designed on one model to another)."""
     pick = (lambda v: v[index]) if isinstance(traj.q, list) else (lambda v: v)
-    return pick(traj.q), pick(traj.qd), traj.targets[index]
+    q, qd, target = pick(traj.q), pick(traj.qd), traj.targets[index]
+    if own_equilibria:
+        q = q.copy()
+        q[0] = model.static_equilibrium(q[0])
+        target = model.static_equilibrium(target)
+    return q, qd, target
 
 
-def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
+def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
+           own_equilibria=False):
     """Replay an optimised input open loop with CVODES, then hold the final input.
 
     Parameters
@@ -57,6 +66,9 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
         Seconds simulated after T with the holding input.
     substeps : int
         Output samples per input interval.
+    own_equilibria : bool
+        Start from ``model``'s own static equilibrium and measure the residual about its own
+        equilibrium at the target (for an input designed on another model).
 
     Returns
     -------
@@ -68,7 +80,7 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
         phi); ``end_error``: the replay's largest distance from the target equilibrium at T.
     """
     n = model.nq
-    q_nlp, qd_nlp, target = _pick(traj, index)
+    q_nlp, qd_nlp, target = _pick(model, traj, index, own_equilibria)
     fun, _ = _fast_functions(model, "cvodes")
     x, u = ca.MX.sym("x", 2 * n), ca.MX.sym("u", model.ntau)
     dae = {"x": x, "p": u, "ode": fun(x, u, ca.DM(model.dynamics.parameter_values))}
@@ -113,16 +125,18 @@ def _hermite(s, q0, v0, q1, v1, h):
     return q, qd
 
 
-def track(model, controller, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10):
+def track(model, controller, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
+          own_equilibria=False):
     """Track the optimised path in closed loop: the optimised input as feed-forward plus the
     LQI's correction u = tau_opt(t) - K [x_j - x_ref(t); int (q_j - q_ref)], with the joints'
     reference the cubic Hermite interpolation of the NLP's joint values and rates. After T the
     reference is the target and the feed-forward the holding input.
 
-    Returns the same keys as :func:`replay` (``grid_error`` against the NLP's states).
+    Returns the same keys as :func:`replay` (``grid_error`` against the NLP's states);
+    ``own_equilibria`` as there.
     """
     n, nj = model.nq, model.ntau
-    q_nlp, qd_nlp, target = _pick(traj, index)
+    q_nlp, qd_nlp, target = _pick(model, traj, index, own_equilibria)
     fun, _ = _fast_functions(model, "cvodes")
     X = ca.MX.sym("X", 2 * n + nj)
     s = ca.MX.sym("s")
@@ -206,11 +220,14 @@ class Tolerance:
     """How closely the CVODES replay must agree with the NLP for the result to stand.
 
     ``joints``: the largest joint difference at the interval ends (rad or m). ``tip``: the
-    largest tip-deformation difference at the interval ends, relative to the replay's peak
-    tip deformation of that quantity (u, v, phi each)."""
+    largest tip-deformation difference at the interval ends, relative to the replay's largest
+    tip deformation, the twist counted as the displacement it causes at ``twist_length`` (as in
+    the objective): a twist of micro-radians next to millimetres of bending is not judged on
+    its own tiny scale."""
 
     joints: float = 1e-3
     tip: float = 0.1
+    twist_length: float = 0.1
 
 
 @dataclass
@@ -242,10 +259,11 @@ def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, i
     """
     tolerance = tolerance or Tolerance()
     rep = replay(model, traj, index=index, hold=hold)
-    rel = {k: rep["grid_error"][k] / max(rep["peak_tip"][k], 1e-300) for k in ("u", "v", "phi")
-           if rep["peak_tip"][k] > 0}
+    weight = {"u": 1.0, "v": 1.0, "phi": tolerance.twist_length}
+    peak = max(max(rep["peak_tip"][k] * weight[k] for k in weight), 1e-300)
+    rel = {k: rep["grid_error"][k] * weight[k] / peak for k in weight}
     agreement = {"joints": rep["grid_error"]["joints"], "tip_relative": rel,
-                 "tolerance": {"joints": tolerance.joints, "tip": tolerance.tip}}
+                 "tolerance": asdict(tolerance)}
     problems = []
     if traj.status != "ok":
         problems.append(f"IPOPT did not converge ({traj.message})")
@@ -254,8 +272,8 @@ def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, i
                         f"{rep['grid_error']['joints']:.2g} > {tolerance.joints:g}")
     for k, v in rel.items():
         if v > tolerance.tip:
-            problems.append(f"the replay's tip {k} differs from the NLP's by {v:.0%} of its peak "
-                            f"(tolerance {tolerance.tip:.0%})")
+            problems.append(f"the replay's tip {k} differs from the NLP's by {v:.0%} of the peak "
+                            f"tip deformation (tolerance {tolerance.tip:.0%})")
     tracking = lqi = None
     if controller is not None:
         tracking = track(model, controller, traj, index=index, hold=hold)

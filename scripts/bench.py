@@ -8,6 +8,11 @@ Rows:
   compilation of its ODE (cold, in a fresh cache); evaluating M, the explicit right-hand side
   and its Jacobian, each per evaluation amortised over a mapped Function of 1,000 states.
 - ptp: the paper's 5-s PTP (centred, offset) with CVODES and IDAS at rtol 1e-6, and undamped.
+- optimize: the paper's PTP optimised on the full model (N = 100, T = 1.5 s, Radau degree 3):
+  IPOPT's solve time and iterations, the time per derivative evaluation (point-by-point vs
+  CasADi's own AD of the NLP), and the replay's residual vibration against the LQI step.
+  One run by default (``--repeat-optimize``); the compiled per-point derivatives are cached
+  (their one-time compilation, about 2 min, is not in the solve time).
 """
 
 import argparse
@@ -110,10 +115,34 @@ def bench_ptp(repeat):
         f"{res.stats['nsteps']} steps, status {res.status}")
 
 
+def bench_optimize(repeat):
+    from flexarm.optimal_ptp import run_optimal_ptp
+
+    print("optimize (paper PTP, full model, N = 100, T = 1.5 s; compilation excluded)")
+    runs = [run_optimal_ptp(T=1.5, N=100) for _ in range(repeat)]
+    solve = statistics.median(r.summary["solve_s"] for r in runs)
+    s = runs[-1].summary
+    stats = runs[-1].trajectory.stats
+    row("optimisation solve (IPOPT)", solve, "s",
+        f"{s['nlp_iterations']} iterations, {s['nlp_message']}; target 60 s")
+    for key, label in (("hess_l", "Lagrangian Hessian"), ("jac_g", "constraint Jacobian")):
+        n = max(stats.get(f"n_call_nlp_{key}", 0), 1)
+        if f"t_wall_nlp_{key}" in stats:
+            row(f"  {label}, per evaluation (point by point)", stats[f"t_wall_nlp_{key}"] / n,
+                "s", f"{n} evaluations")
+    row("  replay residual: LQI step / optimised, u", s["improvement"]["u"], "x", "target 10")
+    row("  replay residual: LQI step / optimised, v", s["improvement"]["v"], "x", "target 10")
+    row("  replay residual: LQI step / optimised, phi", s["improvement"]["phi"], "x", "target 10")
+    row("  verdict (1 = ok: converged and confirmed by the replay)",
+        float(s["status"] == "ok"), "", s["message"][:60])
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--only", default="model,ptp,sweep")
+    parser.add_argument("--only", default="model,ptp,sweep,optimize")
+    parser.add_argument("--repeat-optimize", type=int, default=1,
+                        help="runs of the optimisation row (default 1: it takes about a minute)")
     parser.add_argument("--compile-jacobian", action="store_true",
                         help="also compile the exact AD Jacobian (several minutes)")
     args = parser.parse_args(argv)
@@ -123,6 +152,8 @@ def main(argv=None):
         bench_model(args.repeat, args.compile_jacobian)
     if "ptp" in only:
         bench_ptp(args.repeat)
+    if "optimize" in only:
+        bench_optimize(args.repeat_optimize)
     if "sweep" in only:
         try:
             from bench_sweep import bench_sweep  # noqa: PLC0415

@@ -71,3 +71,48 @@ def test_demo_writes_a_png(tmp_path):
     assert out.returncode == 0, out.stderr
     png = tmp_path / "spherical_rrp_shapes.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+SMALL = ("--set", "link3.modes.bending=1", "--set", "link3.modes.torsion=1")
+
+
+def test_cli_optimize_json_files_and_exit_status(tmp_path):
+    """The paper's PTP on a one-mode arm, coarse grid (N = 6, 1 s): the JSON contract, the
+    files, and an exit status that follows the verdict. The coarse replay disagrees with the
+    NLP (the tip's error is most of its peak), so the result must not stand: best_iterate.npz,
+    marked so, and no trajectory.npz."""
+    out = run("optimize", *SMALL, "--T", "1.0", "--N", "6", "--out", str(tmp_path), "--json")
+    assert "Traceback" not in out.stderr
+    data = json.loads(out.stdout)
+    for key in ("status", "T", "solve_s", "nlp_iterations", "residual_tip", "lqi_residual_tip"):
+        assert key in data, key
+    assert set(data["residual_tip"]) == set(data["lqi_residual_tip"]) == {"u", "v", "phi"}
+    assert data["T"] == 1.0 and data["nlp_iterations"] > 0
+    assert (out.returncode == 0) == (data["status"] == "ok")
+    assert data["status"] == "failed" and "differs from the NLP" in data["message"]
+    with np.load(tmp_path / "best_iterate.npz") as f:
+        meta = json.loads(str(f["metadata"]))
+    assert "not a solution" in meta["warning"] and "casadi" in meta["versions"]
+    assert not (tmp_path / "trajectory.npz").exists()
+    for name in ("tip.png", "residual.png", "joints.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["parameters"][0]["name"] == "spherical_rrp" and summary["N"] == 6
+    assert "| LQI step |" in (tmp_path / "comparison.md").read_text()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("--T", "-1"), "--T must be a positive"),
+    (("--T", "soon"), "--T takes seconds or 'free'"),
+    (("--T", "free"), "needs a time weight"),
+    (("--objective", "comfort=1"), "--objective takes NAME=WEIGHT"),
+    (("--objective", "effort=-1"), "finite number >= 0"),
+    (("--tau-max", "1", "2"), "--tau-max needs 3 positive numbers"),
+    (("--N", "1"), "--N must be at least 2"),
+    (("--set", "link3.length=-1"), "'link3.length' must be a positive number"),
+])
+def test_cli_optimize_bad_input(args, needle, tmp_path):
+    out = run("optimize", *args, "--out", str(tmp_path))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], out.stderr

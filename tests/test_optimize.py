@@ -1,12 +1,14 @@
-"""Trajectory optimisation (first part of its issue): small problems, checked by replay."""
+"""Trajectory optimisation: small problems, checked by CVODES replay and against oracles."""
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from flexarm import load_model
+import flexarm.optimize as fo
+from flexarm import load_model, lqi
 from flexarm.optimize import (Collocation, Limits, MultipleShooting, Objective, OptimizationError,
-                              optimize_ptp)
-from flexarm.verify import replay
+                              Trajectory, optimize_ptp)
+from flexarm.verify import Tolerance, replay, track, verify
 
 START, TARGET = [0.0, 0.0, 0.2], [np.pi / 4, np.pi / 6, 0.4]
 
@@ -42,9 +44,9 @@ def test_rest_to_rest_ends_in_the_static_equilibrium(small):
 
 def test_the_replay_agrees_with_the_nlp_and_respects_the_limits(small):
     """CVODES at rtol = atol = 1e-10 with the optimised piecewise-constant input. At the
-    interval ends the joints agree with the NLP within 1e-3 rad or m (measured 3e-4); the rates
-    stay within their bounds (+1 %) and r inside the stroke margin. The modes agree only
-    roughly on this coarse grid (measured 1.2e-3 m against a 1.8e-3 m peak: the input steps
+    interval ends the joints agree with the NLP within 1e-3 rad or m (measured 2.9e-4); the
+    rates stay within their bounds (+1 %) and r inside the stroke margin. The tip agrees only
+    roughly on this coarse grid (v: measured 1.3e-3 m against a 3.2e-3 m peak: the input steps
     excite ringing that 1/8-s collocation polynomials cannot follow); the next test shows that
     error falling as the grid is refined."""
     model, traj, limits, rep = small
@@ -56,8 +58,9 @@ def test_the_replay_agrees_with_the_nlp_and_respects_the_limits(small):
 
 
 def test_the_replay_disagreement_falls_as_the_grid_is_refined(small):
-    """Doubling N from 8 to 16 at least halves the replay-vs-NLP error of joints and modes
-    (measured 3.1e-4 -> 8.8e-5 and 1.2e-3 -> 3.8e-4)."""
+    """Doubling N from 8 to 16 at least halves the replay-vs-NLP error of the joints and of the
+    tip's u, v and phi (measured 2.9e-4 -> 7.4e-5, 7.9e-4 -> 1.5e-4, 1.3e-3 -> 3.3e-4 and
+    1.0e-6 -> 2.8e-7)."""
     model, traj, limits, rep = small
     fine = optimize_ptp(model, START, TARGET, T=1.0, N=16, limits=limits,
                         objective=Objective(effort=1.0, vibration=0.0))
@@ -69,7 +72,7 @@ def test_the_replay_disagreement_falls_as_the_grid_is_refined(small):
 
 def test_collocation_and_multiple_shooting_agree_on_a_rigid_problem():
     """Without modes both transcriptions discretise the same smooth problem: equal inputs to
-    1e-4 of their size (measured 1e-7)."""
+    1e-4 of their size (measured 2e-7)."""
     model = load_model("spherical_rrp", {"link3.modes.bending": 0, "link3.modes.torsion": 0})
     runs = [optimize_ptp(model, START, TARGET, T=1.0, N=8, transcription=tr,
                          objective=Objective(effort=1.0, vibration=0.0))
@@ -88,3 +91,132 @@ def test_infeasible_limits_and_bad_targets_are_reported():
                          ipopt_options={"ipopt.max_iter": 100})
     assert tight.status == "not_converged"
     assert "limits" in tight.message or "iteration" in tight.message
+
+
+RIGID = {"link3.modes.bending": 0, "link3.modes.torsion": 0}
+ONE_MODE = {"link3.modes.bending": 1, "link3.modes.torsion": 1}
+
+
+def test_pointwise_derivatives_equal_casadis_own(monkeypatch):
+    """The Jacobian and Lagrangian Hessian assembled from per-point symbolic derivatives equal
+    CasADi's AD of the whole NLP at a random point and random multipliers (offset payload, so
+    that torsion and bending couple). Both are exact: agreement to 1e-12 of the largest entry,
+    rounding only (measured 1e-15). The residual inside the NLP is made the symbolic one here,
+    so that CasADi's reference is exact AD and not differences of the compiled code."""
+    model = load_model("spherical_rrp", {**ONE_MODE, "payload.offset": [-0.07, -0.07, 0.0]})
+    seen = {}
+    original = fo._pointwise_derivatives
+    monkeypatch.setattr(fo, "_fast_functions",
+                        lambda m, integrator: (m.dynamics.parametric["implicit"], {}))
+
+    def spy(opti, heavy):
+        seen["opti"], seen["funs"] = opti, original(opti, heavy)
+        return seen["funs"]
+
+    monkeypatch.setattr(fo, "_pointwise_derivatives", spy)
+    optimize_ptp(model, START, TARGET, T=1.0, N=4, ipopt_options={"ipopt.max_iter": 0})
+    opti, funs = seen["opti"], seen["funs"]
+    rng = np.random.default_rng(7)
+    x = rng.uniform(0.1, 1.0, opti.x.shape[0])
+    lam = rng.normal(size=opti.g.shape[0])
+    lam_f = ca.MX.sym("lam_f")
+    J_ref = ca.Function("J", [opti.x], [ca.jacobian(opti.g, opti.x)])(x)
+    H_ref = ca.Function("H", [opti.x, lam_f, opti.lam_g], [ca.triu(ca.hessian(
+        lam_f * opti.f + ca.dot(opti.lam_g, opti.g), opti.x)[0])])(x, 0.7, lam)
+    _, J = funs["jac_g"](x, [])
+    H = funs["hess_lag"](x, [], 0.7, lam)
+    for mine, ref in ((J, J_ref), (H, H_ref)):
+        scale = float(ca.mmax(ca.fabs(ref)))
+        assert float(ca.mmax(ca.fabs(ca.densify(mine) - ca.densify(ref)))) < 1e-12 * scale
+
+
+def test_verify_flags_a_replay_that_disagrees_with_the_nlp(small):
+    """On the coarse 8-interval grid the replay's tip v differs from the NLP's by a large part
+    of the peak tip deformation (measured 40 %): the default tolerance (10 %) fails the result
+    although IPOPT converged, and a loose tolerance (100 %) lets it stand."""
+    model, traj, _, _ = small
+    strict = verify(model, traj)
+    assert traj.status == "ok" and strict.status == "failed"
+    assert "differs from the NLP" in strict.message
+    assert verify(model, traj, tolerance=Tolerance(joints=1e-2, tip=1.0)).status == "ok"
+
+
+def test_lqi_tracking_on_the_design_model_follows_the_nlp(small):
+    """Tracked by the LQI on the model it was designed on, the optimised path's joints stay
+    within the replay's own agreement with the NLP (1e-3), and the LQI's correction is small
+    against the feed-forward (under 5 % of the peak input; measured 2.2 %)."""
+    model, traj, _, rep = small
+    ctrl = lqi(model, TARGET, np.r_[np.full(3, 0.1), np.zeros(3), np.full(3, 10.0)],
+               np.full(3, 1e-6))
+    tr = track(model, ctrl, traj)
+    assert tr["grid_error"]["joints"] < 1e-3
+    late = rep["t"] <= traj.T
+    correction = np.abs(tr["tau"][late] - rep["tau"][late]).max()
+    assert correction < 0.05 * np.abs(traj.tau).max()
+
+
+def test_a_robust_design_over_identical_cases_is_the_single_design():
+    """Two identical copies of the model sharing the input (the second one free to end where
+    it likes, at the cost of its energy left at T) must give the single-model optimum: equal
+    inputs to 1e-4 of their size (measured 4e-6)."""
+    model = load_model("spherical_rrp", ONE_MODE)
+    kw = dict(T=1.0, N=10, objective=Objective(effort=1.0, vibration=10.0))
+    single = optimize_ptp(model, START, TARGET, **kw)
+    both = optimize_ptp(model, START, TARGET, cases=[{}, {}], **kw)
+    assert both.status == "ok" and isinstance(both.q, list) and len(both.targets) == 2
+    np.testing.assert_allclose(both.tau, single.tau, atol=1e-4 * np.abs(single.tau).max())
+
+
+def test_a_worst_case_design_over_two_payloads():
+    """One input for a centred and an offset payload, minimising the worse of the two: IPOPT
+    converges; the nominal (first) model ends at rest at its own target equilibrium on the
+    replay (within 1e-3, as the joints agree), the offset one near its own (within 5e-3: it
+    is only asked to keep little energy; measured 1.1e-3)."""
+    model = load_model("spherical_rrp", ONE_MODE)
+    cases = [{"payload.offset": [0.0, 0.0, 0.0]}, {"payload.offset": [0.0, -0.05, 0.0]}]
+    traj = optimize_ptp(model, START, TARGET, T=1.0, N=12, cases=cases, robust="worst",
+                        objective=Objective(effort=1.0, vibration=10.0))
+    assert traj.status == "ok", traj.message
+    ends = [replay(model.with_overrides(c), traj, index=i)["end_error"]
+            for i, c in enumerate(cases)]
+    assert ends[0] < 1e-3 and ends[1] < 5e-3, ends
+    assert np.abs(traj.targets[0] - traj.targets[1]).max() > 1e-4  # really two models
+
+
+def test_a_free_horizon_finds_the_minimum_time():
+    """Minimum time (time weight only, a tiny effort weight) under torque bounds: IPOPT's T*
+    is minimal, checked independently. A fixed horizon 3 % shorter is infeasible and one 3 %
+    longer is feasible."""
+    model = load_model("spherical_rrp", RIGID)
+    limits = Limits(tau=(40.0, 40.0, 150.0), rate=(5.0, 5.0, 3.0), T=(0.2, 3.0))
+    fast = optimize_ptp(model, START, TARGET, T=None, N=10, limits=limits,
+                        objective=Objective(effort=1e-6, vibration=0.0, smoothness=0.0, time=1.0))
+    assert fast.status == "ok", fast.message
+    assert limits.T[0] < fast.T < limits.T[1]
+    assert np.isclose(np.abs(fast.tau).max(axis=0), limits.tau, rtol=1e-3).any()  # bang-bang
+    kw = dict(N=10, limits=limits, objective=Objective(effort=1.0, vibration=0.0, smoothness=0.0),
+              ipopt_options={"ipopt.max_iter": 200})
+    assert optimize_ptp(model, START, TARGET, T=0.97 * fast.T, **kw).status == "not_converged"
+    assert optimize_ptp(model, START, TARGET, T=1.03 * fast.T, **kw).status == "ok"
+
+
+def test_a_trajectory_file_keeps_its_arrays_and_metadata(small, tmp_path):
+    model, traj, _, _ = small
+    traj.metadata["note"] = "kept"
+    back = Trajectory.load(traj.save(tmp_path / "t.npz"))
+    np.testing.assert_array_equal(back.tau, traj.tau)
+    np.testing.assert_array_equal(back.q, traj.q)
+    assert back.status == traj.status and back.T == traj.T and back.metadata["note"] == "kept"
+
+
+def test_bad_problem_arguments_are_named():
+    model = load_model("spherical_rrp", RIGID)
+    for kw, match in ((dict(T=-1.0), "positive"), (dict(robust="best"), "robust"),
+                      (dict(transcription="euler"), "transcription"),
+                      (dict(cases=[{}], models=[model]), "not both")):
+        with pytest.raises(OptimizationError, match=match):
+            optimize_ptp(model, START, TARGET, **{"N": 4, **kw})
+    with pytest.raises(OptimizationError, match="scheme"):
+        Collocation(3, "gauss")
+    with pytest.raises(OptimizationError, match="too few intervals.*N >= 4"):
+        optimize_ptp(load_model("spherical_rrp", ONE_MODE), START, TARGET, N=3)

@@ -1,0 +1,110 @@
+#!/usr/bin/env python3
+"""Optimise the paper's PTP manoeuvre on the flexible spherical arm and compare it with the
+LQI step of equal duration, also with the payload offset.
+
+    python3 scripts/optimise_ptp.py [--T 1.5] [--N 100] [--out results/optimise] [--robust]
+
+The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
+
+1. ``centred/``: optimised for the payload at its mass centre, replayed by CVODES open loop,
+   tracked by the LQI, compared with the LQI step (figures, comparison.md, summary.json);
+2. the same input tracked by the LQI on the arm with the paper's offset payload
+   (-0.0707, -0.0707, 0) m, which the design did not know;
+3. with ``--robust``, ``robust/``: one input optimised for both payloads at once (the
+   worse of their residual vibrations). IPOPT often fails to converge on that problem at
+   N = 100 (it can take minutes and is reported as not converged), hence opt-in.
+
+``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
+both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+from flexarm import FlexarmError
+from flexarm.io import ensure_dir, versions, write_text_atomic
+from flexarm.optimal_ptp import comparison_table, run_optimal_ptp, write_results
+from flexarm.ptp import build_ptp
+from flexarm.verify import lqi_step, track
+
+OFFSET = [-0.0707, -0.0707, 0.0]  # payload mass centre in frame {4}, m (paper section 5)
+
+
+def _row(design, on, method, residual, peak_tau):
+    return (f"| {design} | {on} | {method} | {1e3 * residual['u']:.3g} | "
+            f"{1e3 * residual['v']:.3g} | {1e3 * residual['phi']:.3g} | "
+            + ", ".join(f"{x:.4g}" for x in peak_tau) + " |")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--T", type=float, default=1.5, help="manoeuvre time, s (default 1.5)")
+    parser.add_argument("--N", type=int, default=100, help="input intervals (default 100)")
+    parser.add_argument("--out", default="results/optimise")
+    parser.add_argument("--robust", action="store_true",
+                        help="also optimise one input for both payloads (slow, may not converge)")
+    args = parser.parse_args(argv)
+    try:
+        if not args.T > 0 or args.N < 2:
+            raise FlexarmError("--T must be positive and --N at least 2.")
+        out = ensure_dir(args.out)
+        print(f"optimising the PTP in T = {args.T:g} s, N = {args.N} (payload centred) ...",
+              flush=True)
+        centred = run_optimal_ptp(T=args.T, N=args.N, progress=True)
+        write_results(centred, out / "centred")
+        print(comparison_table(centred), flush=True)
+        arm_off, ctrl_off, _ = build_ptp(overrides={"payload.offset": OFFSET})
+        cross = track(arm_off, ctrl_off, centred.trajectory, own_equilibria=True)
+        step_off = lqi_step(arm_off, ctrl_off, arm_off.static_equilibrium(
+            centred.trajectory.q[0]), args.T)
+        robust = None
+        if args.robust:
+            print("optimising one input for both payloads (robust, worst) ...", flush=True)
+            robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="worst",
+                                     cases=[{"payload.offset": [0.0, 0.0, 0.0]},
+                                            {"payload.offset": OFFSET}])
+            write_results(robust, out / "robust")
+    except FlexarmError as exc:
+        print(f"optimise_ptp: error: {exc}", file=sys.stderr)
+        return 2
+    s = centred.summary
+    v = centred.verifications[0]
+    lines = ["| design | payload | method | residual u mm | residual v mm | residual phi mrad | "
+             "peak inputs (N m, N m, N) |", "|---|---|---|---|---|---|---|"]
+    lines.append(_row("optimised, centred", "centred", "open loop (CVODES replay)",
+                      v.replay["residual_tip"], s["peak_tau"]))
+    lines.append(_row("optimised, centred", "centred", "LQI tracking", v.tracking["residual_tip"],
+                      abs(v.tracking["tau"]).max(axis=0)))
+    lines.append(_row("optimised, centred", "offset", "LQI tracking", cross["residual_tip"],
+                      abs(cross["tau"]).max(axis=0)))
+    if robust is not None:
+        for name, ver in zip(("centred", "offset"), robust.verifications):
+            lines.append(_row("robust (both payloads)", name, "open loop (CVODES replay)",
+                              ver.replay["residual_tip"], robust.summary["peak_tau"]))
+            lines.append(_row("robust (both payloads)", name, "LQI tracking",
+                              ver.tracking["residual_tip"], abs(ver.tracking["tau"]).max(axis=0)))
+    lines.append(_row("LQI step", "centred", "closed loop", v.lqi["residual_tip"],
+                      v.lqi["peak_tau"]))
+    lines.append(_row("LQI step", "offset", "closed loop", step_off["residual_tip"],
+                      step_off["peak_tau"]))
+    designs = [centred] + ([robust] if robust is not None else [])
+    verdicts = "\n".join(f"- {name}: **{d.summary['status']}** ({d.summary['message']}); IPOPT "
+                         f"{d.summary['nlp_iterations']} iterations, {d.summary['solve_s']:.1f} s"
+                         for name, d in zip(("centred design", "robust design"), designs))
+    report = (f"# Optimised PTP vs the LQI step\n\nThe paper's PTP (0, 0, 0.2 m) -> (90 deg, "
+              f"60 deg, 0.6 m) in T = {args.T:g} s, N = {args.N} intervals of piecewise-constant "
+              f"input, Radau collocation (degree 3), IPOPT. Residual: the largest |tip - tip at "
+              f"the static equilibrium| from T to T + 1 s, measured by CVODES (rtol = atol = "
+              f"1e-10), not claimed by the NLP. Offset payload: {OFFSET} m in frame {{4}}.\n\n"
+              f"{verdicts}\n\n" + "\n".join(lines) + "\n\nVersions: "
+              + ", ".join(f"{k} {x}" for k, x in versions().items()) + "\n")
+    write_text_atomic(Path(out) / "report.md", report)
+    print(report)
+    ok = all(d.summary["status"] == "ok" for d in designs)
+    print(f"{'all designs stand' if ok else 'a design did not stand'}; results in {out}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
