@@ -358,12 +358,13 @@ def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
     """The initial guess ``at(t, k)``: (q, qd, qdd, tau) at times t in intervals k (arrays
     n x len(t)).
 
-    Without a warm start: the quasi-static motion of :func:`_quasi_static_guess`. With one (an
+    Without a warm start: a smoothstep from one static equilibrium to the other, sampled at
+    the interval starts and held over each interval, rates and accelerations zero, the inputs
+    blended from one holding input to the other. (The problem is not convex and the guess
+    matters; this one did best of those tried on the paper's PTP.) With one (an
     earlier solution, typically on a coarser grid): its states interpolated linearly in
     (rescaled) time, the accelerations their slopes, its inputs as they were."""
-    if warm == "quasi_static":
-        return _quasi_static_guess(m, q0, qT, T0, N)
-    if warm is None or warm == "rest":
+    if warm is None:
         def at(t, k):
             s = np.asarray(k, float) / N
             dq = (qT - q0)[:, None]
@@ -385,40 +386,6 @@ def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
         qdd = ((qd_w[k + 1] - qd_w[k]) / (t_w[k + 1] - t_w[k])[:, None]).T * warm.T / T0
         tau = np.array([warm.input_at(x) if x < warm.T else warm.tau[-1] for x in tw]).T
         return q, qd * warm.T / T0, qdd * warm.T / T0, tau
-    return at
-
-
-def _quasi_static_guess(m, q0, qT, T0, N):
-    """Joints along a smoothstep with their own rates and accelerations, the modes in static
-    equilibrium under gravity at each node (interpolated between), and the inputs from the
-    inverse dynamics of that motion: the joint rows of the equations of motion hold exactly,
-    the modal rows up to the inertial loading the quasi-static modes ignore."""
-    nj = m.ntau
-    fi = m.flexible_index
-    nodes = np.linspace(0, T0, N + 1)
-    dq = qT[:nj] - q0[:nj]
-
-    def joints(t):
-        a = np.clip(np.asarray(t) / T0, 0, 1)
-        return (q0[:nj, None] + np.outer(dq, 3 * a**2 - 2 * a**3),
-                np.outer(dq, 6 * a - 6 * a**2) / T0, np.outer(dq, 6 - 12 * a) / T0**2)
-
-    qj, _, _ = joints(nodes)
-    modes = np.array([m.static_equilibrium(np.concatenate([qj[:, k], q0[nj:]]))[fi]
-                      for k in range(N + 1)]).T if fi else np.zeros((0, N + 1))
-    rates = np.gradient(modes, nodes, axis=1) if fi else modes
-    implicit = m.dynamics.parametric["implicit"]
-    p = ca.DM(m.dynamics.parameter_values)
-
-    def at(t, k):
-        t = np.asarray(t, float)
-        q, qd, qdd = (np.zeros((m.nq, t.size)) for _ in range(3))
-        q[:nj], qd[:nj], qdd[:nj] = joints(t)
-        for row, i in enumerate(fi):
-            q[i] = np.interp(t, nodes, modes[row])
-            qd[i] = np.interp(t, nodes, rates[row])
-        r0 = implicit.map(t.size)(q, qd, qdd, np.zeros((nj, t.size)), ca.repmat(p, 1, t.size))
-        return q, qd, qdd, np.array(r0)[:nj]  # r = r0 - B tau with B = [I; 0]
     return at
 
 

@@ -200,6 +200,18 @@ def test_a_free_horizon_finds_the_minimum_time():
     assert optimize_ptp(model, START, TARGET, T=1.03 * fast.T, **kw).status == "ok"
 
 
+def test_a_warm_start_from_the_solution_stays_there(small):
+    """Started from its own solution (node states and inputs as they were, the collocation
+    points interpolated linearly), IPOPT must come back to the same inputs (1e-4 of their
+    size) and not take longer than from the default guess (measured 15 against 22 iterations:
+    IPOPT's barrier restarts from mu = 0.1 without the multipliers)."""
+    model, traj, limits, _ = small
+    again = optimize_ptp(model, START, TARGET, T=1.0, N=8, limits=limits, warm_start=traj,
+                         objective=Objective(effort=1.0, vibration=0.0))
+    assert again.status == "ok" and again.iterations <= traj.iterations
+    np.testing.assert_allclose(again.tau, traj.tau, atol=1e-4 * np.abs(traj.tau).max())
+
+
 def test_a_trajectory_file_keeps_its_arrays_and_metadata(small, tmp_path):
     model, traj, _, _ = small
     traj.metadata["note"] = "kept"
