@@ -101,17 +101,21 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
     states.extend(np.array(held(x0=state, p=traj.tau_hold)["xf"]).T)
     times.extend(traj.T + np.linspace(hold / samples, hold, samples))
     taus.extend([traj.tau_hold] * samples)
-    X, t = np.array(states), np.array(times)
+    return _history(model, traj.T, times, states, taus, grid, q_nlp, target)
+
+
+def _history(model, T, times, states, taus, grid, q_nlp, target):
+    """The dict :func:`replay` and :func:`track` return, from their samples and the states at
+    the interval ends (``grid``), compared with the NLP's (``q_nlp``) and the target."""
+    n, nj = model.nq, model.ntau
+    X, t, G = np.array(states), np.array(times), np.array(grid)
     tip = tip_deformation(model, X[:, :n].T)
-    static = tip_deformation(model, target)
-    G = np.array(grid)
-    nj = model.ntau
     tip_grid, tip_nlp = tip_deformation(model, G[:, :n].T), tip_deformation(model, q_nlp.T)
     grid_error = {"joints": float(np.max(np.abs(G[:, :nj] - q_nlp[:, :nj])))}
     grid_error.update({k: float(np.max(np.abs(tip_grid[k] - tip_nlp[k]))) for k in tip})
-    return {"t": t, "q": X[:, :n], "qd": X[:, n:], "tau": np.array(taus), "tip": tip,
-            "residual_tip": residual_amplitudes(t, tip, traj.T, static),
-            "peak_tip": _peaks(t, tip, traj.T), "grid_error": grid_error,
+    return {"t": t, "q": X[:, :n], "qd": X[:, n:2 * n], "tau": np.array(taus), "tip": tip,
+            "residual_tip": residual_amplitudes(t, tip, T, tip_deformation(model, target)),
+            "peak_tip": _peaks(t, tip, T), "grid_error": grid_error,
             "end_error": float(np.max(np.abs(G[-1, :n] - target)))}
 
 
@@ -180,17 +184,7 @@ def track(model, controller, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, a
     taus.extend(np.array(tau_fun(o, sl, par)).ravel() for o, sl in zip(out, local))
     states.extend(out)
     times.extend(traj.T + local)
-    Xs, t = np.array(states), np.array(times)
-    tip = tip_deformation(model, Xs[:, :n].T)
-    static = tip_deformation(model, target)
-    G = np.array(grid)
-    tip_grid, tip_nlp = tip_deformation(model, G[:, :n].T), tip_deformation(model, q_nlp.T)
-    grid_error = {"joints": float(np.max(np.abs(G[:, :nj] - q_nlp[:, :nj])))}
-    grid_error.update({k: float(np.max(np.abs(tip_grid[k] - tip_nlp[k]))) for k in tip})
-    return {"t": t, "q": Xs[:, :n], "qd": Xs[:, n:2 * n], "tau": np.array(taus), "tip": tip,
-            "residual_tip": residual_amplitudes(t, tip, traj.T, static),
-            "peak_tip": _peaks(t, tip, traj.T), "grid_error": grid_error,
-            "end_error": float(np.max(np.abs(G[-1, :n] - target)))}
+    return _history(model, traj.T, times, states, taus, grid, q_nlp, target)
 
 
 def lqi_step(model, controller, start, T, hold=1.0, dt=None, rtol=1e-10, atol=1e-10):
