@@ -130,6 +130,16 @@ def bench_optimize(repeat):
         if f"t_wall_nlp_{key}" in stats:
             row(f"  {label}, per evaluation (point by point)", stats[f"t_wall_nlp_{key}"] / n,
                 "s", f"{n} evaluations")
+    from flexarm.optimize import optimize_ptp
+    from flexarm.ptp import build_ptp
+
+    arm, _, spec = build_ptp()
+    ref = optimize_ptp(arm, spec["start"], spec["target"], T=1.5, N=100, derivatives="casadi",
+                       ipopt_options={"ipopt.max_iter": 2})
+    for key, label in (("hess_l", "Lagrangian Hessian"), ("jac_g", "constraint Jacobian")):
+        n = max(ref.stats.get(f"n_call_nlp_{key}", 0), 1)
+        row(f"  {label}, per evaluation (CasADi's own AD, VM)", ref.stats[f"t_wall_nlp_{key}"] / n,
+            "s", f"{n} evaluations, 2 iterations")
     row("  replay residual: LQI step / optimised, u", s["improvement"]["u"], "x", "target 10")
     row("  replay residual: LQI step / optimised, v", s["improvement"]["v"], "x", "target 10")
     row("  replay residual: LQI step / optimised, phi", s["improvement"]["phi"], "x", "target 10")
