@@ -422,6 +422,10 @@ def _explain(status):
         "Restoration_Failed": "IPOPT could not restore feasibility: the limits are likely too "
                               "tight for the horizon",
         "Local_Infeasibility": "the limits cannot be met: the horizon is likely too short",
+        "Error_In_Step_Computation": "IPOPT's linear systems became singular: the problem is "
+                                     "likely degenerate or badly scaled (seen with offset "
+                                     "payloads at N = 100); try another N or T",
+        "Solved_To_Acceptable_Level": "IPOPT met only its looser 'acceptable' tolerance",
     }
     return f"{status}: {hints.get(status, 'IPOPT did not converge')}"
 
