@@ -251,7 +251,7 @@ def cmd_optimize(args):
     out = ensure_dir(args.out)  # before the long solve: an unwritable folder fails now
     result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                              objective=objective, limits=limits, cases=cases, robust=args.robust,
-                             hold=args.hold, progress=not args.json)
+                             hold=args.hold, warm_start=args.warm_start, progress=not args.json)
     files = write_results(result, out)
     s = result.summary
     keys = ("status", "message", "T", "N", "solve_s", "nlp_iterations", "residual_tip",
@@ -345,6 +345,9 @@ def build_parser():
     p.add_argument("--offset", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m; repeat for a robust design over "
                         "several offsets")
+    p.add_argument("--warm-start", choices=("centred",),
+                   help="first solve with the payload at its mass centre and start from that "
+                        "(use it with --offset: the offset payload rarely converges otherwise)")
     p.add_argument("--robust", choices=("mean", "worst"), default="mean",
                    help="robust vibration term over the offsets (default mean)")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from .errors import FlexarmError
 from .io import ensure_dir, versions, write_text_atomic
 from .lqi import lqi
 from .optimize import Limits, Objective, optimize_ptp
@@ -38,13 +39,17 @@ def _worst(dicts):
 
 def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, T=1.5, N=100,
                     objective=None, limits=None, cases=None, robust="mean",
-                    transcription="collocation", tolerance=None, hold=1.0, progress=False):
+                    transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
+                    progress=False):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
     the LQI is designed on each model. With ``cases`` (override dicts, as for
     :func:`flexarm.sweep`) one input history serves every case (a robust design) and each
     case is verified on its own model.
+
+    ``warm_start="centred"`` first solves the same problem with the payload at its mass
+    centre and starts from that solution (an offset payload rarely converges otherwise).
 
     Returns
     -------
@@ -58,9 +63,19 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         if cases else [ctrl]
     objective = objective or Objective()
     limits = limits or Limits()
-    traj = optimize_ptp(arm, spec["start"], spec["target"], T=T, N=N, objective=objective,
-                        limits=limits, transcription=transcription,
-                        models=models if cases else None, robust=robust, progress=progress)
+    kw = dict(T=T, N=N, objective=objective, limits=limits, transcription=transcription,
+              progress=progress)
+    warm = None
+    if warm_start == "centred":
+        # solve with the payload at its mass centre first and start from that solution: the
+        # paper's offset payload converges so (21 iterations at N = 100) and not from the
+        # default guess
+        centred = arm.with_overrides({"payload.offset": [0.0, 0.0, 0.0]})
+        warm = optimize_ptp(centred, spec["start"], spec["target"], **kw)
+    elif warm_start is not None:
+        raise FlexarmError(f"warm_start must be None or 'centred', not {warm_start!r}.")
+    traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
+                        robust=robust, warm_start=warm, **kw)
     checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
               for i, (m, c) in enumerate(zip(models, ctrls))]
     failed = [v for v in checks if v.status != "ok"]
@@ -86,7 +101,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
         "objective": asdict(objective), "limits": asdict(limits),
-        "tolerance": asdict(tolerance or Tolerance()), "hold_s": hold,
+        "tolerance": asdict(tolerance or Tolerance()), "hold_s": hold, "warm_start": warm_start,
         "transcription": repr(transcription), "parameters": [m.parameters for m in models],
         "versions": versions(),
     }

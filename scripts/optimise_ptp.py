@@ -10,7 +10,8 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
    tracked by the LQI, compared with the LQI step (figures, comparison.md, summary.json);
 2. the same input tracked by the LQI on the arm with the paper's offset payload
    (-0.0707, -0.0707, 0) m, which the design did not know;
-3. with ``--robust``, ``robust/``: one input optimised for both payloads at once (the
+3. ``offset/``: optimised for the offset payload, started from the centred solution;
+4. with ``--robust``, ``robust/``: one input optimised for both payloads at once (the
    worse of their residual vibrations). IPOPT often fails to converge on that problem at
    N = 100 (it can take minutes and is reported as not converged), hence opt-in.
 
@@ -58,6 +59,10 @@ def main(argv=None):
         cross = track(arm_off, ctrl_off, centred.trajectory, own_equilibria=True)
         step_off = lqi_step(arm_off, ctrl_off, arm_off.static_equilibrium(
             centred.trajectory.q[0]), args.T)
+        print("optimising for the offset payload, from the centred solution ...", flush=True)
+        offset = run_optimal_ptp(overrides={"payload.offset": OFFSET}, T=args.T, N=args.N,
+                                 warm_start="centred", progress=True)
+        write_results(offset, out / "offset")
         robust = None
         if args.robust:
             print("optimising one input for both payloads (robust, worst) ...", flush=True)
@@ -78,6 +83,11 @@ def main(argv=None):
                       abs(v.tracking["tau"]).max(axis=0)))
     lines.append(_row("optimised, centred", "offset", "LQI tracking", cross["residual_tip"],
                       abs(cross["tau"]).max(axis=0)))
+    vo = offset.verifications[0]
+    lines.append(_row("optimised, offset", "offset", "open loop (CVODES replay)",
+                      vo.replay["residual_tip"], offset.summary["peak_tau"]))
+    lines.append(_row("optimised, offset", "offset", "LQI tracking", vo.tracking["residual_tip"],
+                      abs(vo.tracking["tau"]).max(axis=0)))
     if robust is not None:
         for name, ver in zip(("centred", "offset"), robust.verifications):
             lines.append(_row("robust (both payloads)", name, "open loop (CVODES replay)",
@@ -88,10 +98,11 @@ def main(argv=None):
                       v.lqi["peak_tau"]))
     lines.append(_row("LQI step", "offset", "closed loop", step_off["residual_tip"],
                       step_off["peak_tau"]))
-    designs = [centred] + ([robust] if robust is not None else [])
+    designs = [centred, offset] + ([robust] if robust is not None else [])
     verdicts = "\n".join(f"- {name}: **{d.summary['status']}** ({d.summary['message']}); IPOPT "
                          f"{d.summary['nlp_iterations']} iterations, {d.summary['solve_s']:.1f} s"
-                         for name, d in zip(("centred design", "robust design"), designs))
+                         for name, d in zip(("centred design", "offset design",
+                                             "robust design"), designs))
     report = (f"# Optimised PTP vs the LQI step\n\nThe paper's PTP (0, 0, 0.2 m) -> (90 deg, "
               f"60 deg, 0.6 m) in T = {args.T:g} s, N = {args.N} intervals of piecewise-constant "
               f"input, Radau collocation (degree 3), IPOPT. Residual: the largest |tip - tip at "

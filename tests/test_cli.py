@@ -101,6 +101,19 @@ def test_cli_optimize_json_files_and_exit_status(tmp_path):
     assert "| LQI step |" in (tmp_path / "comparison.md").read_text()
 
 
+def test_cli_optimize_offset_from_the_centred_solution(tmp_path):
+    """--warm-start centred solves the centred problem first and starts the offset one from
+    it; the summary says so and the run completes with the JSON contract."""
+    out = run("optimize", *SMALL, "--T", "1.0", "--N", "8", "--offset", "0", "-0.05", "0",
+              "--warm-start", "centred", "--out", str(tmp_path), "--json")
+    assert "Traceback" not in out.stderr
+    data = json.loads(out.stdout)
+    assert data["nlp_iterations"] > 0 and data["status"] in ("ok", "failed")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["warm_start"] == "centred"
+    assert summary["overrides"]["payload.offset"] == [0.0, -0.05, 0.0]
+
+
 @pytest.mark.parametrize("args,needle", [
     (("--T", "-1"), "--T must be a positive"),
     (("--T", "soon"), "--T takes seconds or 'free'"),
