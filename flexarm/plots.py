@@ -71,6 +71,16 @@ def _mark(axes, t):
             ax.axvline(t, color="k", lw=0.8, ls=":")
 
 
+def _finish_time_plot(fig, axes, path, title, mark_time, legend_loc):
+    axes[0].legend(fontsize=8, loc=legend_loc)
+    axes[-1].set_xlabel("t [s]")
+    _mark(axes, mark_time)
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    return path
+
+
 def plot_tip_histories(results, path, title="Tip deformation", mark_time=None):
     """Tip v, u, phi against time (the paper's Figs. 7-12), the cases overlaid on equal axes.
 
@@ -85,13 +95,7 @@ def plot_tip_histories(results, path, title="Tip deformation", mark_time=None):
         ax.set_ylabel(f"{field} [{unit}]")
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel("t [s]")
-    _mark(axes, mark_time)
-    fig.suptitle(title)
-    fig.tight_layout()
-    _save(fig, path)
-    return path
+    return _finish_time_plot(fig, axes, path, title, mark_time, "upper right")
 
 
 def plot_residuals(results, static, path, T, title="Distance from the static equilibrium"):
@@ -106,13 +110,7 @@ def plot_residuals(results, static, path, T, title="Distance from the static equ
         ax.set_ylabel(f"|{field} - static| [{unit}]")
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=8, loc="lower left")
-    axes[-1].set_xlabel("t [s]")
-    _mark(axes, T)
-    fig.suptitle(title)
-    fig.tight_layout()
-    _save(fig, path)
-    return path
+    return _finish_time_plot(fig, axes, path, title, T, "lower left")
 
 
 def plot_joints_and_inputs(results, path, joint_names=("theta1", "theta2", "r"), mark_time=None):
