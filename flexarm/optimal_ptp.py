@@ -10,9 +10,8 @@ import numpy as np
 
 from .errors import FlexarmError
 from .io import ensure_dir, versions, write_text_atomic
-from .lqi import lqi
 from .optimize import Limits, Objective, optimize_ptp
-from .ptp import build_ptp
+from .ptp import build_ptp, design_lqi
 from .verify import Tolerance, verify
 
 __all__ = ["run_optimal_ptp", "write_results", "comparison_table", "OptimalPTP"]
@@ -59,8 +58,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     """
     arm, ctrl, spec = build_ptp(model, controller, overrides)
     models = [arm.with_overrides(c) for c in cases] if cases else [arm]
-    ctrls = [lqi(m, spec["target"], spec["Q"], spec["R"], rigid=spec["rigid"]) for m in models] \
-        if cases else [ctrl]
+    ctrls = [design_lqi(m, spec) for m in models] if cases else [ctrl]
     objective = objective or Objective()
     limits = limits or Limits()
     kw = dict(T=T, N=N, objective=objective, limits=limits, transcription=transcription,
@@ -96,6 +94,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "lqi_peak_tip": _worst([r["peak_tip"] for r in lqis]),
         "peak_tau": np.max(np.abs(traj.tau), axis=0).tolist(),
         "lqi_peak_tau": np.max([r["peak_tau"] for r in lqis], axis=0).tolist(),
+        "lqi_status": [r["status"] for r in lqis],
         "agreement": [v.agreement for v in checks],
         "start": list(spec["start"]), "target": list(spec["target"]),
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,

@@ -23,10 +23,10 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .errors import FlexarmError
-from .linearize import static_input
 from .codegen import compile_function
+from .errors import FlexarmError
 from .io import atomic_path
+from .linearize import static_input
 from .simulate import _fast_functions, _tip_index
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
@@ -113,13 +113,19 @@ class Trajectory:
     stats: dict = field(default_factory=dict)
     models: list = field(default_factory=list)
     targets: list = field(default_factory=list)  # per model: the static equilibrium at the end
+    metadata: dict = field(default_factory=dict)
 
     @property
     def target_q(self):
         """The static equilibrium the manoeuvre ends in (the first model's)."""
         return self.targets[0]
 
-    metadata: dict = field(default_factory=dict)
+    def states(self, index=0):
+        """(q, qd) at the interval ends, (N+1, nq) each, of model ``index`` (robust designs
+        hold one per model)."""
+        if isinstance(self.q, list):
+            return self.q[index], self.qd[index]
+        return self.q, self.qd
 
     def save(self, path):
         """Write NPZ (arrays, and a JSON ``metadata`` string with the status, solver
@@ -302,15 +308,15 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         vib = sum(vib_terms) / len(vib_terms)
     J = objective.effort * effort + objective.vibration * vib
     if objective.smoothness:
-        m0 = trajectories[0]
-        steps = ca.horzcat(U[:, 0] - m0[4], ca.diff(U, 1, 1), m0[5] - U[:, -1])
+        *_, hold_start, hold_end = trajectories[0]  # the nominal model's holding inputs
+        steps = ca.horzcat(U[:, 0] - hold_start, ca.diff(U, 1, 1), hold_end - U[:, -1])
         J = J + objective.smoothness * ca.sumsqr(steps / tau_max[:, None]) / h
     if free_T:
         J = J + objective.time * Tv
     opti.minimize(J)
     options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6, "ipopt.print_level": 5 if verbose else 0,
                "print_time": False, "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
-    if heavy and derivatives == "pointwise":
+    if heavy:
         options.update(_pointwise_derivatives(opti, heavy))
     options.update(ipopt_options or {})
     opti.solver("ipopt", options)
@@ -319,7 +325,6 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         from tqdm import tqdm
 
         bar = tqdm(desc="IPOPT iterations", unit=" it", leave=False)
-
         opti.callback(lambda i: bar.update(1))
     t0 = time.perf_counter()
     try:
@@ -372,8 +377,7 @@ def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
             return (q0[:, None] + dq * (3 * s**2 - 2 * s**3), zero, zero,
                     np.outer(tau0, 1 - (3 * s**2 - 2 * s**3)) + np.outer(tauT, 3 * s**2 - 2 * s**3))
         return at
-    q_w = warm.q[index] if isinstance(warm.q, list) else warm.q
-    qd_w = warm.qd[index] if isinstance(warm.qd, list) else warm.qd
+    q_w, qd_w = warm.states(index)
     if q_w.shape[1] != m.nq:
         raise OptimizationError(f"the warm start has {q_w.shape[1]} coordinates, the model {m.nq}.")
     t_w = warm.t
@@ -461,9 +465,9 @@ def _scales(m, rest):
 def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
     n, nj = m.nq, m.ntau
     p = ca.DM(m.dynamics.parameter_values)
-    # variables scaled to order one: joints 1, modal deflections 1e-2 m, twists 1e-4 rad (the
-    # torsion of the centred payload is that small and makes the NLP ill-conditioned unscaled);
-    # rates x10 and accelerations x100 of those
+    # variables scaled to order one by the displacement scales of _scales (unscaled, the tiny
+    # torsion of a centred payload made the NLP ill-conditioned); rates x10 and accelerations
+    # x100 of those
     qs = _scales(m, rest)
     S = ca.DM(np.concatenate([qs, 10 * qs]))
     Xv = opti.variable(2 * n, N + 1)
@@ -491,18 +495,18 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
     guess_vars = {"nodes": (Xv, np.array(S).ravel())}
     if isinstance(tr, Collocation):
         d = tr.degree
-        _, C, D, B = _collocation_coefficients(d, tr.scheme)
+        points, C, D, B = _collocation_coefficients(d, tr.scheme)
         Xcv = opti.variable(2 * n, N * d)
         Xc = ca.repmat(S, 1, N * d) * Xcv
         Av = opti.variable(n, N * d)
         A = ca.repmat(ca.DM(100 * qs), 1, N * d) * Av
-        roots = _collocation_coefficients(d, tr.scheme)[0][1:]
-        guess_vars["collocation"] = (Xcv, np.array(S).ravel(), Av, 100 * qs, roots)
+        guess_vars["collocation"] = (Xcv, np.array(S).ravel(), Av, 100 * qs, points[1:])
         # the compiled residual when IPOPT gets the point-by-point derivatives (its values only
         # are used); CasADi's own AD needs the symbolic one (the compiled one has no exact AD)
         implicit = (_fast_functions(m, "idas")[0] if heavy is not None
                     else m.dynamics.parametric["implicit"]).map(N * d)
         Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
+        Z = ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc)  # the points' arguments (q, qd, qdd, tau)
         raw = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
         # each row scaled so that its largest coefficient of the scaled accelerations is one:
         # 1 / max_j |M_ij(q0) a_j| with a_j the acceleration scales. (Scaling by the diagonal
@@ -513,8 +517,8 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
         res = ca.diag(ca.DM(row_scale)) @ raw
         constraint = ca.vec(res) == 0
         opti.subject_to(constraint)
-        (heavy if heavy is not None else []).append(_Residuals(m, ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc), row_scale,
-                                constraint, raw))
+        if heavy is not None:
+            heavy.append(_Residuals(m, Z, row_scale, constraint, raw))
         for k in range(N):
             pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
             for j in range(1, d + 1):
@@ -642,6 +646,5 @@ def _pointwise_derivatives(opti, heavy):
 
 def _select(rows, n):
     """The constant 0/1 matrix picking ``rows`` out of n."""
-    S = ca.DM(ca.Sparsity.triplet(len(rows), n, list(range(len(rows))), [int(r) for r in rows]),
-              1.0)
-    return S
+    return ca.DM(ca.Sparsity.triplet(len(rows), n, list(range(len(rows))),
+                                     [int(r) for r in rows]), 1.0)

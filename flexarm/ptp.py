@@ -6,7 +6,12 @@ from .lqi import load_controller, lqi
 from .model import load_model
 from .simulate import simulate
 
-__all__ = ["run_ptp", "build_ptp"]
+__all__ = ["run_ptp", "build_ptp", "design_lqi"]
+
+
+def design_lqi(model, spec):
+    """The LQI of a controller specification (its target and weights) designed on ``model``."""
+    return lqi(model, spec["target"], spec["Q"], spec["R"], rigid=spec["rigid"])
 
 
 def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None):
@@ -22,7 +27,7 @@ def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None):
         q = np.zeros(arm.nq)
         q[:nj] = spec[key]
         arm.check_q(q, f"the {key} of {spec['path']}")
-    ctrl = lqi(arm, spec["target"], spec["Q"], spec["R"], rigid=spec["rigid"])
+    ctrl = design_lqi(arm, spec)
     return arm, ctrl, spec
 
 

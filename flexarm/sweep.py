@@ -187,7 +187,7 @@ def _prepare(model_spec, controller_spec):
 def run_case(model_spec, controller_spec, tf, overrides, cases_dir):
     """Run one case and write its files; returns its summary row. Never raises for a bad
     case: its status says what went wrong."""
-    from .lqi import lqi
+    from .ptp import design_lqi
     from .simulate import simulate
 
     cid = case_id(overrides)
@@ -195,7 +195,7 @@ def run_case(model_spec, controller_spec, tf, overrides, cases_dir):
     try:
         base, spec = _prepare(model_spec, controller_spec)
         model = base.with_overrides(overrides)
-        ctrl = lqi(model, spec["target"], spec["Q"], spec["R"], rigid=spec["rigid"])
+        ctrl = design_lqi(model, spec)
         res = simulate(model, ctrl, spec["start"], tf or spec["tf"], spec["dt"])
         res.metadata.update(case_id=cid, case_overrides=_plain(overrides))
         res.save(Path(cases_dir) / f"{cid}.npz")

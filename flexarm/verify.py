@@ -23,8 +23,11 @@ __all__ = ["replay", "track", "lqi_step", "verify", "Tolerance", "Verification",
 
 
 def residual_amplitudes(t, tip, T, static):
-    """The largest |tip - tip at the static equilibrium| after T, per tip quantity."""
-    late = t > T + 1e-12
+    """The largest |tip - tip at the static equilibrium| after T, per tip quantity (NaN when
+    the history ends before T, as a failed run's may)."""
+    late = np.asarray(t) > T + 1e-12
+    if not late.any():
+        return {k: float("nan") for k in tip}
     return {k: float(np.max(np.abs(np.asarray(tip[k])[late] - static[k]))) for k in tip}
 
 
@@ -42,8 +45,8 @@ def _pick(model, traj, index, own_equilibria):
     """The NLP's states of model ``index`` and its target; with ``own_equilibria`` the start
     and the target are instead ``model``'s own static equilibria at the same joint values
     (to apply an input designed on one model to another)."""
-    pick = (lambda v: v[index]) if isinstance(traj.q, list) else (lambda v: v)
-    q, qd, target = pick(traj.q), pick(traj.qd), traj.targets[index]
+    q, qd = traj.states(index)
+    target = traj.targets[index]
     if own_equilibria:
         q = q.copy()
         q[0] = model.static_equilibrium(q[0])
@@ -194,16 +197,16 @@ def lqi_step(model, controller, start, T, hold=1.0, dt=None, rtol=1e-10, atol=1e
     Returns
     -------
     dict
-        ``result`` (the SimulationResult), ``t``, ``tip``, ``tau``, ``residual_tip``,
-        ``peak_tip`` and ``peak_tau`` (per joint, up to T + hold).
+        ``result`` (the SimulationResult), ``status`` and ``message`` (the simulation's: a
+        step that leaves the stroke or fails is measured over the history it has), ``t``,
+        ``tip``, ``tau``, ``residual_tip``, ``peak_tip`` and ``peak_tau`` (per joint).
     """
     dt = dt or min(0.002, T / 100)
     res = simulate(model, controller, start, T + hold, dt, rtol=rtol, atol=atol)
-    if res.status != "ok":
-        return {"result": res, "status": res.status, "message": res.message}
     tip = {k: res.tip[k] for k in ("u", "v", "phi")}
     static = tip_deformation(model, model.static_equilibrium(controller.target_q))
-    return {"result": res, "status": "ok", "t": res.t, "tip": tip, "tau": res.tau,
+    return {"result": res, "status": res.status, "message": res.message, "t": res.t,
+            "tip": tip, "tau": res.tau,
             "residual_tip": residual_amplitudes(res.t, tip, T, static),
             "peak_tip": _peaks(res.t, tip, T),
             "peak_tau": np.max(np.abs(res.tau), axis=0).tolist()}
@@ -271,8 +274,8 @@ def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, i
     tracking = lqi = None
     if controller is not None:
         tracking = track(model, controller, traj, index=index, hold=hold)
-        q0 = traj.q[index] if isinstance(traj.q, list) else traj.q
-        lqi = lqi_step(model, controller, q0[0] if start is None else start, traj.T, hold)
+        q0 = traj.states(index)[0][0] if start is None else start
+        lqi = lqi_step(model, controller, q0, traj.T, hold)
     status = "ok" if not problems else "failed"
     message = "IPOPT converged and the replay agrees with the NLP" if not problems else \
         "; ".join(problems)

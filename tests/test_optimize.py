@@ -232,3 +232,18 @@ def test_bad_problem_arguments_are_named():
         Collocation(3, "gauss")
     with pytest.raises(OptimizationError, match="too few intervals.*N >= 4"):
         optimize_ptp(load_model("spherical_rrp", ONE_MODE), START, TARGET, N=3)
+
+
+def test_an_lqi_step_that_leaves_the_stroke_is_reported_not_measured(spherical):
+    """Aimed at r = 0.74 m the paper's LQI leaves the stroke before t = 1 s: the comparison
+    step says so (status and message) and has no residual after T = 1.5 s to report (NaN),
+    instead of failing with a missing key or inventing one."""
+    from flexarm import load_controller
+    from flexarm.verify import lqi_step
+
+    paper = load_controller("lqi_paper")
+    ctrl = lqi(spherical, [np.pi / 2, np.pi / 3, 0.74], paper["Q"], paper["R"])
+    step = lqi_step(spherical, ctrl, paper["start"], T=1.5, rtol=1e-6, atol=1e-8)
+    assert step["status"] == "stroke_limit" and "left the stroke" in step["message"]
+    assert all(np.isnan(v) for v in step["residual_tip"].values())
+    assert step["peak_tip"]["v"] > 1e-3 and len(step["peak_tau"]) == 3
