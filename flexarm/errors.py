@@ -1,8 +1,11 @@
-"""Errors that flexarm raises for bad input.
+"""Every error that flexarm raises for bad input, in one place.
 
-Every error is a :class:`ValueError` subclass whose message is one plain sentence naming
-the problem, so the CLI can print it as is.
+Each is a :class:`FlexarmError` (a :class:`ValueError`) whose message is one plain sentence
+naming the problem, so the command line can print it as it is and exit with status 2.
 """
+
+__all__ = ["FlexarmError", "ModelFileError", "OverrideError", "StateError", "ControllerError",
+           "SimulationError", "SweepError", "OptimizationError", "OutputError"]
 
 
 class FlexarmError(ValueError):
@@ -19,3 +22,23 @@ class OverrideError(FlexarmError):
 
 class StateError(FlexarmError):
     """A state is not physical: outside the stroke, non-finite, or the wrong size."""
+
+
+class ControllerError(FlexarmError):
+    """A controller, reference or controller file is not valid for the model it is used on."""
+
+
+class SimulationError(FlexarmError):
+    """Bad arguments to a simulation (the run itself reports failures through its status)."""
+
+
+class SweepError(FlexarmError):
+    """A sweep's cases, grid, CSV, output folder or executor are not valid."""
+
+
+class OptimizationError(FlexarmError):
+    """A trajectory-optimisation problem is ill-posed (bad limits, start, target, sizes)."""
+
+
+class OutputError(FlexarmError):
+    """An output folder or file cannot be written."""

@@ -6,13 +6,9 @@ import platform
 import tempfile
 from pathlib import Path
 
-from .errors import FlexarmError
+from .errors import OutputError
 
 __all__ = ["atomic_path", "write_text_atomic", "versions", "ensure_dir"]
-
-
-class OutputError(FlexarmError):
-    """An output folder or file cannot be written."""
 
 
 def ensure_dir(path):

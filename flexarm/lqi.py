@@ -7,23 +7,19 @@ Riccati equation.
 """
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import control
 import numpy as np
 
-from .errors import FlexarmError
+from .errors import ControllerError
 from .linearize import linearize
+from .spec import read_toml
 
 __all__ = ["LQIController", "lqi", "load_controller", "CONTROLLERS_DIR"]
 
 CONTROLLERS_DIR = Path(__file__).resolve().parent.parent / "controllers"
-
-
-class ControllerError(FlexarmError):
-    """A controller specification or design input is not valid."""
 
 
 @dataclass
@@ -146,12 +142,9 @@ def load_controller(spec):
     path = Path(spec)
     if not (path.suffix == ".toml" or path.exists()):
         path = CONTROLLERS_DIR / f"{spec}.toml"
-    if not path.is_file():
+    if not path.exists():
         raise ControllerError(f"controller file {spec} does not exist.")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ControllerError(f"{path}: not valid TOML ({exc}).") from None
+    raw = read_toml(path, ControllerError)
     known = {"name", "description", "kind", "rigid", "Q_diag", "R_diag", "start", "target", "tf",
              "dt"}
     for key in raw:

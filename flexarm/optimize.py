@@ -24,17 +24,13 @@ import casadi as ca
 import numpy as np
 
 from .codegen import compile_function
-from .errors import FlexarmError
+from .errors import OptimizationError
 from .io import atomic_path
 from .linearize import static_input
 from .simulate import _fast_functions, _tip_index
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
            "Trajectory", "OptimizationError"]
-
-
-class OptimizationError(FlexarmError):
-    """A trajectory-optimisation problem is ill-posed (bad limits, start, target...)."""
 
 
 @dataclass

@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from .errors import ControllerError
 from .lqi import load_controller, lqi
 from .model import load_model
 from .simulate import simulate
@@ -21,8 +22,6 @@ def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None):
     nj = arm.ntau
     for key in ("start", "target"):
         if len(spec[key]) != nj:
-            from .lqi import ControllerError
-
             raise ControllerError(f"{spec['path']}: key '{key}' must give {nj} joint values.")
         q = np.zeros(arm.nq)
         q[:nj] = spec[key]

@@ -17,16 +17,12 @@ import casadi as ca
 import numpy as np
 
 from .codegen import compile_function, last_library
-from .errors import FlexarmError
+from .errors import SimulationError
 from .io import atomic_path, versions
 
 __all__ = ["simulate", "SimulationResult", "tip_deformation"]
 
 CHUNK_S = 0.5  # the stroke is checked between chunks of this length
-
-
-class SimulationError(FlexarmError):
-    """Bad arguments to simulate (the run itself reports failures through ``status``)."""
 
 
 def _tip_index(model):

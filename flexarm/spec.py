@@ -17,7 +17,8 @@ from pathlib import Path
 
 from .errors import ModelFileError, OverrideError
 
-__all__ = ["MODELS_DIR", "resolve_model_path", "read_model_file", "apply_overrides", "parse_value"]
+__all__ = ["MODELS_DIR", "resolve_model_path", "read_model_file", "read_toml", "apply_overrides",
+           "parse_value"]
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 _LINK = re.compile(r"^link([1-9][0-9]*)$")
@@ -106,6 +107,34 @@ TOP = {
 }
 
 _SUBTABLES = {"modes": MODES, "names": NAMES}
+
+
+def read_toml(path, error=ModelFileError):
+    """Parse a TOML file, or raise ``error`` with one sentence saying why it cannot be read.
+
+    A folder, a file that is not text (a NUL byte), not UTF-8, or starts with a byte-order
+    mark (which TOML forbids) is named as such instead of surfacing as a decoding traceback.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise error(f"{path} is a folder, not a TOML file.")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise error(f"{path}: cannot be read ({exc.strerror}).") from None
+    if data.startswith(b"\xef\xbb\xbf"):
+        raise error(f"{path}: starts with a byte-order mark; save it as UTF-8 without one.")
+    if b"\x00" in data:
+        raise error(f"{path}: is a binary file, not a TOML text file.")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: is not UTF-8 text (byte {exc.start} is 0x{data[exc.start]:02x}); "
+                    "save it as UTF-8.") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML ({exc}).") from None
 
 
 def resolve_model_path(spec):
@@ -315,13 +344,7 @@ def read_model_file(spec, overrides=None):
         The overridden file content, its validated form, and the file's path.
     """
     path = resolve_model_path(spec)
-    try:
-        with open(path, "rb") as fh:
-            raw = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ModelFileError(f"{path}: not valid TOML ({exc}).") from None
-    except OSError as exc:
-        raise ModelFileError(f"{path}: cannot be read ({exc.strerror}).") from None
+    raw = read_toml(path, ModelFileError)
     raw = apply_overrides(raw, overrides or {}, str(path))
     return raw, validate(raw, str(path)), path
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FlexarmError
+from .errors import FlexarmError, SweepError
 from .io import atomic_path, ensure_dir, write_text_atomic
 from .spec import parse_value
 
@@ -31,10 +31,6 @@ __all__ = ["sweep", "grid_cases", "parse_grid", "cases_from_csv", "case_id", "Sw
 SUMMARY_METRICS = ["status", "peak_tip_u", "peak_tip_v", "peak_tip_phi", "rms_tip_u",
                    "rms_tip_v", "rms_tip_phi", "final_tip_u", "final_tip_v", "final_tip_phi",
                    "settling_phi_s", "wall_s", "message"]
-
-
-class SweepError(FlexarmError):
-    """A sweep's cases, grid, CSV or executor are not valid."""
 
 
 # ---------------------------------------------------------------- cases

@@ -10,7 +10,8 @@ import pytest
 
 from flexarm import StateError
 from flexarm.linearize import linearize, reduced_dynamics
-from flexarm.lqi import ControllerError, load_controller, lqi
+from flexarm.errors import ControllerError
+from flexarm.lqi import load_controller, lqi
 from flexarm.paper import check_statements
 from flexarm.ptp import run_ptp
 from flexarm.simulate import SimulationResult, simulate, tip_deformation
