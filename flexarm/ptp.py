@@ -7,7 +7,7 @@ from .lqi import load_controller, lqi
 from .model import load_model
 from .simulate import simulate
 
-__all__ = ["run_ptp", "build_ptp", "design_lqi"]
+__all__ = ["run_ptp", "build_ptp", "design_lqi", "simulate_task"]
 
 
 def design_lqi(model, spec):
@@ -30,11 +30,19 @@ def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None):
     return arm, ctrl, spec
 
 
+def simulate_task(model, spec, tf=None, dt=None, integrator="cvodes", rtol=1e-6, atol=1e-8):
+    """Design a controller file's controller on ``model`` and simulate its task; returns
+    (controller, SimulationResult)."""
+    ctrl = design_lqi(model, spec)
+    res = simulate(model, ctrl, spec["start"], tf or spec["tf"], dt or spec["dt"],
+                   integrator=integrator, rtol=rtol, atol=atol)
+    res.metadata["controller_file"] = spec["path"]
+    return ctrl, res
+
+
 def run_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, tf=None,
             integrator="cvodes", rtol=1e-6, atol=1e-8, dt=None):
     """Simulate a controller file's PTP task on a model; returns (model, ctrl, result)."""
-    arm, ctrl, spec = build_ptp(model, controller, overrides)
-    res = simulate(arm, ctrl, spec["start"], tf or spec["tf"], dt or spec["dt"],
-                   integrator=integrator, rtol=rtol, atol=atol)
-    res.metadata["controller_file"] = spec["path"]
+    arm, _, spec = build_ptp(model, controller, overrides)
+    ctrl, res = simulate_task(arm, spec, tf, dt, integrator, rtol, atol)
     return arm, ctrl, res

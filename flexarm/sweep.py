@@ -183,16 +183,14 @@ def _prepare(model_spec, controller_spec):
 def run_case(model_spec, controller_spec, tf, overrides, cases_dir):
     """Run one case and write its files; returns its summary row. Never raises for a bad
     case: its status says what went wrong."""
-    from .ptp import design_lqi
-    from .simulate import simulate
+    from .ptp import simulate_task
 
     cid = case_id(overrides)
     start = time.perf_counter()
     try:
         base, spec = _prepare(model_spec, controller_spec)
         model = base.with_overrides(overrides)
-        ctrl = design_lqi(model, spec)
-        res = simulate(model, ctrl, spec["start"], tf or spec["tf"], spec["dt"])
+        _, res = simulate_task(model, spec, tf)
         res.metadata.update(case_id=cid, case_overrides=_plain(overrides))
         res.save(Path(cases_dir) / f"{cid}.npz")
         row = _summary_row(res, res.wall_s)
