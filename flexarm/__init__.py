@@ -1,39 +1,42 @@
 """flexarm: flexible robot manipulators by the structural flexibility matrix method.
 
-The public API: :func:`load_model` builds a :class:`Model` from a TOML description; the
-model's equations of motion come from CasADi automatic differentiation of its energies.
+The public API, by stage (user code never needs a submodule):
+
+- models and equations: :func:`load_model`, :class:`Model`, :class:`Outputs` (named sensors),
+  :func:`linearize`;
+- controllers and references: :class:`Controller` and the factories :func:`lqi`, :func:`lqr`,
+  :func:`pd`, :func:`lqg`, :func:`tracking`; :func:`step`, :func:`smooth_ptp`, :func:`shaped`,
+  :func:`trajectory_reference`; controller files :func:`load_controller`,
+  :func:`controller_from_spec`;
+- simulation: :func:`simulate`, :class:`SimulationResult`;
+- studies: :func:`run_ptp`, :func:`compare`, :func:`sweep`, :func:`optimize_ptp`;
+- errors: :class:`FlexarmError` and its subclasses.
 """
 
-from .errors import FlexarmError, ModelFileError, OverrideError, StateError
+from .compare import compare
+from .controller_files import controller_from_spec, load_controller
+from .controllers import (CallableController, Controller, LQGController, LQIController,
+                          LQRController, PDController, lqg, lqi, lqr, pd, tracking)
+from .errors import (ControllerError, FlexarmError, ModelFileError, OptimizationError,
+                     OutputError, OverrideError, SimulationError, StateError, SweepError)
 from .linearize import linearize
-from .lqi import LQIController, load_controller, lqi
 from .model import Model, load_model
 from .optimize import Limits, Objective, Trajectory, optimize_ptp
+from .outputs import Outputs
+from .ptp import run_ptp
+from .references import Reference, shaped, smooth_ptp, step, trajectory_reference
 from .simulate import SimulationResult, simulate
 from .sweep import cases_from_csv, grid_cases, sweep
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "FlexarmError",
-    "LQIController",
-    "Limits",
-    "Objective",
-    "Trajectory",
-    "SimulationResult",
-    "cases_from_csv",
-    "grid_cases",
-    "linearize",
-    "load_controller",
-    "lqi",
-    "optimize_ptp",
-
-    "simulate",
-    "sweep",
-    "Model",
-    "ModelFileError",
-    "OverrideError",
-    "StateError",
-    "__version__",
-    "load_model",
+    "CallableController", "Controller", "ControllerError", "FlexarmError", "LQGController",
+    "LQIController", "LQRController", "Limits", "Model", "ModelFileError", "Objective",
+    "OptimizationError", "OutputError", "Outputs", "OverrideError", "PDController",
+    "Reference", "SimulationError", "SimulationResult", "StateError", "SweepError",
+    "Trajectory", "__version__", "cases_from_csv", "compare", "controller_from_spec",
+    "grid_cases", "linearize", "load_controller", "load_model", "lqg", "lqi", "lqr",
+    "optimize_ptp", "pd", "run_ptp", "shaped", "simulate", "smooth_ptp", "step", "sweep",
+    "tracking", "trajectory_reference",
 ]

@@ -132,7 +132,8 @@ def cmd_ptp(args):
     if not args.no_animation:
         animate_arm(model, res, out / "arm.gif")
     summary = res.summary()
-    keys = ("status", "message", "wall_s", "final_q", "max_r", "peak_tip", "final_tip", "rms_tip")
+    keys = ("status", "message", "wall_s", "final_q", "max_r", "peak_tip", "final_tip", "rms_tip",
+            "peak_tau", "saturated_s")
     if args.json:
         _print_json({k: summary[k] for k in keys if k in summary} | {"out": str(out)})
     else:
@@ -142,6 +143,36 @@ def cmd_ptp(args):
             v = summary[k]
             print(f"  {k}: u = {v['u']:.4e} m, v = {v['v']:.4e} m, phi = {v['phi']:.4e} rad")
     return 0 if res.status == "ok" else 1
+
+
+def cmd_compare(args):
+    from .compare import compare
+
+    overrides = _overrides(args)
+    if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
+        raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
+    if args.move_time is not None and not (np.isfinite(args.move_time) and args.move_time > 0):
+        raise FlexarmError(f"--move-time must be a positive number of seconds, got "
+                           f"{args.move_time}.")
+    controllers = args.controller or ["lqi_paper"]
+    result = compare(args.model, controllers, tf=args.tf, out=args.out, move_time=args.move_time,
+                     overrides=overrides, progress=not args.json)
+    rows = result["rows"]
+    failed = [r for r in rows if r["status"] != "ok"]
+    if args.json:
+        from .compare import json_safe
+
+        _print_json(json_safe({"model": args.model, "task": result["task"],
+                               "move_time": result["move_time"], "out": str(args.out),
+                               "files": result["files"], "rows": rows}))
+    else:
+        print(f"{len(rows)} controllers on {args.model}; residual after {result['move_time']:g} s; "
+              f"table in {Path(args.out) / 'comparison.md'}")
+        for r in rows:
+            res = [r[f"residual_tip_{k}_{u}"] for k, u in (("u", "m"), ("v", "m"), ("phi", "rad"))]
+            text = ", ".join("-" if not np.isfinite(x) else f"{x:.3e}" for x in res)
+            print(f"  {r['controller']}: {r['status']}; residual u, v, phi = {text}")
+    return 0 if not failed else 1
 
 
 def cmd_sweep(args):
@@ -286,7 +317,8 @@ def build_parser():
     p.add_argument("--q", type=float, nargs="+", metavar="Q", help="configuration (as for fk)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_modes)
-    p = sub.add_parser("ptp", help="LQI point-to-point manoeuvre of the full nonlinear model")
+    p = sub.add_parser("ptp", help="point-to-point manoeuvre of the full nonlinear model with "
+                                   "any controller file (lqi, lqr, pd, lqg)")
     _add_model_args(p)
     p.add_argument("--controller", default="lqi_paper",
                    help="controller TOML path or bundled name (default: lqi_paper)")
@@ -299,6 +331,25 @@ def build_parser():
     p.add_argument("--no-animation", action="store_true", help="skip the GIF")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_ptp)
+    p = sub.add_parser(
+        "compare", help="run one manoeuvre with several controllers: table and figures",
+        description="Run the manoeuvre of the first controller file with every controller "
+                    "given (repeat --controller), on the same model, and write comparison.md, "
+                    "comparison.csv, comparison.json (peak, RMS and settling of the tip's u, v, "
+                    "phi, residual vibration after the move, peak and RMS inputs, time "
+                    "saturated) and tip.png, residual.png, joints.png into --out. Exit 1 when a "
+                    "run did not end ok.")
+    _add_model_args(p)
+    p.add_argument("--controller", action="append", metavar="FILE",
+                   help="controller TOML path or bundled name (repeatable; default lqi_paper)")
+    p.add_argument("--tf", type=float, help="final time, s (default: the first file's)")
+    p.add_argument("--move-time", type=float, metavar="S",
+                   help="time after which the residual vibration is measured (default: the "
+                        "longest reference, or tf/2 when all are steps)")
+    p.add_argument("--out", default="results/compare",
+                   help="output folder (default: results/compare)")
+    p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
+    p.set_defaults(func=cmd_compare)
     p = sub.add_parser(
         "sweep", help="batch PTP runs over parameter values (local processes or Dask)",
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -10,6 +10,7 @@ the current configuration (it depends on the protruding length r).
 import casadi as ca
 import numpy as np
 
+from .codegen import compile_function, last_library
 from .energies import build_energies
 
 __all__ = ["Derived", "Dynamics", "derive"]
@@ -39,6 +40,33 @@ class Derived:
         self.flexible_index = flexible_index
         self.parameter_names = parameter_names
         self.cache = {}
+        self.name = "model"  # the chain's name: names the compiled libraries
+        self._compiled = {}
+
+    def compiled(self, kind="ode"):
+        """See :meth:`Dynamics.compiled` (one compiled library per structure)."""
+        if kind not in ("ode", "implicit"):
+            raise ValueError(f"kind must be 'ode' or 'implicit', not {kind!r}.")
+        if kind not in self._compiled:
+            s = self.symbols
+            tag = self.name
+            if kind == "ode":
+                x = ca.SX.sym("x", 2 * self.nq)
+                f = self.parametric["ode"]
+                fun = ca.Function(f"{tag}_ode", [x, s["tau"], s["p"]], [f(x, s["tau"], s["p"])],
+                                  ["x", "tau", "p"], ["xdot"], {"cse": True})
+            else:
+                f = self.parametric["implicit"]
+                args = [s["q"], s["qd"], s["qdd"], s["tau"], s["p"]]
+                fun = ca.Function(f"{tag}_implicit", args, [f(*args)],
+                                  ["q", "qd", "qdd", "tau", "p"], ["residual"], {"cse": True})
+            stats = {}
+            out = compile_function(fun, with_jacobian=False, stats=stats)
+            if out is not fun:
+                out = ca.external(out.name(), last_library(out.name()),
+                                  {"enable_fd": True, "fd_method": "forward"})
+            self._compiled[kind] = (out, stats)
+        return self._compiled[kind]
 
 
 class Dynamics:
@@ -72,6 +100,14 @@ class Dynamics:
                     "cache"):
             return getattr(derived, name)
         raise AttributeError(name)
+
+    def compiled(self, kind="ode"):
+        """The parametric ODE ``(x, tau, p) -> xdot`` (``kind="ode"``) or implicit residual
+        ``(q, qd, qdd, tau, p) -> M qdd - rhs`` (``"implicit"``), compiled to C once per model
+        structure where a compiler exists (else CasADi's VM), with derivatives by forward
+        differences of the compiled code, as SUNDIALS does by default (exact AD Jacobians stay
+        on the uncompiled Functions). Returns (Function, stats of the compilation)."""
+        return self.derived.compiled(kind)
 
 
 def derive(chain):
@@ -118,4 +154,6 @@ def derive(chain):
     parametric = {name: ca.Function(name, ins + [p], outs, names_in + ["p"], names_out)
                   for name, (ins, outs, names_in, names_out) in specs.items()}
     symbols = dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, rhs=rhs, qdd_expr=acc)
-    return Derived(nq, nj, parametric, specs, symbols, list(fi), list(chain.params.names))
+    derived = Derived(nq, nj, parametric, specs, symbols, list(fi), list(chain.params.names))
+    derived.name = chain.name
+    return derived

@@ -57,7 +57,7 @@ def static_input(model, q, rigid=False):
     return np.array(model.dynamics.potential_gradient(q)).ravel()[: model.ntau]
 
 
-def linearize(model, q, qd=None, tau=None, rigid=False):
+def linearize(model, q, qd=None, tau=None, rigid=False, outputs=None):
     """Linearise the model about (q, qd, tau) into a python-control ``StateSpace``.
 
     Parameters
@@ -73,13 +73,17 @@ def linearize(model, q, qd=None, tau=None, rigid=False):
         ``model.static_equilibrium(q)`` as q.
     rigid : bool
         Remove the flexible coordinates (the paper's rigid sub-model).
+    outputs : list of str, optional
+        Named outputs (sensors, :class:`flexarm.Outputs`) for C and D, linearised through
+        the equations of motion (an acceleration output has a direct feedthrough D); with
+        ``rigid`` they are evaluated with the modes held at zero. Default: the states.
 
     Returns
     -------
     control.StateSpace
         States ``[q..., qd...]`` named after the coordinates (rates with a ``_dot`` suffix),
-        inputs ``tau_<joint>``, outputs equal to the states. The operating point is in
-        ``sys.operating_point`` as a dict (x, u, xdot).
+        inputs ``tau_<joint>``, outputs the states or the named outputs. The operating point
+        is in ``sys.operating_point`` as a dict (x, u, xdot, and y with outputs).
     """
     q = model.check_q(q)
     qd = np.zeros(model.nq) if qd is None else model._vector(qd, model.nq, "qd")
@@ -93,8 +97,40 @@ def linearize(model, q, qd=None, tau=None, rigid=False):
         raise StateError("the linearisation is not finite at this state.")
     states = names + [f"{c}_dot" for c in names]
     inputs = [f"tau_{j}" for j in model.joint_names]
-    sys = control.ss(A, B, np.eye(2 * n), np.zeros((2 * n, model.ntau)),
-                     states=states, inputs=inputs, outputs=states,
+    C, D, labels, y = np.eye(2 * n), np.zeros((2 * n, model.ntau)), states, None
+    if outputs is not None:
+        C, D, labels, y = _output_matrices(model, list(outputs), q, qd, tau, rigid)
+    sys = control.ss(A, B, C, D, states=states, inputs=inputs, outputs=labels,
                      name=f"{model.name}_{'rigid' if rigid else 'flexible'}")
     sys.operating_point = {"x": x, "u": tau, "xdot": xdot.ravel()}
+    if y is not None:
+        sys.operating_point["y"] = y
     return sys
+
+
+def _output_matrices(model, names, q, qd, tau, rigid):
+    """C, D, labels and values of named outputs y(q, qd, qdd(q, qd, tau)) at the point."""
+    from .outputs import Outputs
+
+    out = Outputs(model)
+    s = model.dynamics.symbols
+    n, nj = model.nq, model.ntau
+    qs, qds, taus, p = s["q"], s["qd"], s["tau"], s["p"]
+    yexpr = out.expression(names, qs, qds, s["qdd_expr"])
+    if rigid:
+        fi = model.flexible_index
+        modal = ca.vertcat(*[qs[i] for i in fi], *[qds[i] for i in fi])
+        yexpr = ca.substitute(yexpr, modal, ca.DM.zeros(modal.shape[0]))
+        x = ca.vertcat(qs[:nj], qds[:nj])
+    else:
+        x = ca.vertcat(qs, qds)
+    f = ca.Function("y_lin", [qs, qds, taus, p],
+                    [yexpr, ca.jacobian(yexpr, x), ca.jacobian(yexpr, taus)])
+    qv, qdv = q.copy(), qd.copy()
+    if rigid:
+        qv[model.flexible_index] = 0.0
+        qdv[model.flexible_index] = 0.0
+    yv, C, D = (np.array(v) for v in f(qv, qdv, tau, model.dynamics.parameter_values))
+    if not (np.all(np.isfinite(C)) and np.all(np.isfinite(D))):
+        raise StateError("the output linearisation is not finite at this state.")
+    return C, D, out.labels(names), yv.ravel()

@@ -4,14 +4,13 @@ the LQI step of equal duration, and write the result files (used by ``flexarm op
 
 import json
 from dataclasses import asdict, dataclass, field
-from types import SimpleNamespace
 
 import numpy as np
 
 from .errors import FlexarmError
 from .io import ensure_dir, versions, write_text_atomic
 from .optimize import Limits, Objective, optimize_ptp
-from .ptp import build_ptp, design_lqi
+from .ptp import build_ptp, design_controller
 from .verify import Tolerance, verify
 
 __all__ = ["run_optimal_ptp", "write_results", "comparison_table", "OptimalPTP"]
@@ -58,7 +57,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     """
     arm, ctrl, spec = build_ptp(model, controller, overrides)
     models = [arm.with_overrides(c) for c in cases] if cases else [arm]
-    ctrls = [design_lqi(m, spec) for m in models] if cases else [ctrl]
+    ctrls = [design_controller(m, spec) for m in models] if cases else [ctrl]
     objective = objective or Objective()
     limits = limits or Limits()
     kw = dict(T=T, N=N, objective=objective, limits=limits, transcription=transcription,
@@ -81,20 +80,20 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     message = checks[0].message if not failed else "; ".join(
         f"case {i}: {v.message}" if len(checks) > 1 else v.message
         for i, v in enumerate(checks) if v.status != "ok")
-    replayed = [v.replay for v in checks]
-    lqis = [v.lqi for v in checks]
+    replayed = [v.replay.metrics for v in checks]
+    lqis = [v.lqi.metrics for v in checks]
     summary = {
         "status": status, "message": message, "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,
         "nlp_iterations": traj.iterations, "objective_value": traj.objective,
         "residual_tip": _worst([r["residual_tip"] for r in replayed]),
         "lqi_residual_tip": _worst([r["residual_tip"] for r in lqis]),
-        "tracking_residual_tip": _worst([v.tracking["residual_tip"] for v in checks]),
+        "tracking_residual_tip": _worst([v.tracking.metrics["residual_tip"] for v in checks]),
         "peak_tip": _worst([r["peak_tip"] for r in replayed]),
         "lqi_peak_tip": _worst([r["peak_tip"] for r in lqis]),
         "peak_tau": np.max(np.abs(traj.tau), axis=0).tolist(),
         "lqi_peak_tau": np.max([r["peak_tau"] for r in lqis], axis=0).tolist(),
-        "lqi_status": [r["status"] for r in lqis],
+        "lqi_status": [v.lqi.status for v in checks],
         "agreement": [v.agreement for v in checks],
         "start": list(spec["start"]), "target": list(spec["target"]),
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
@@ -118,10 +117,10 @@ def comparison_table(result):
     of equal duration."""
     s = result.summary
     v = result.verifications[0]
-    rows = [("optimised, open-loop replay", v.replay, s["peak_tau"]),
-            ("optimised, LQI tracking", v.tracking,
-             np.max(np.abs(v.tracking["tau"]), axis=0).tolist()),
-            ("LQI step", v.lqi, v.lqi["peak_tau"])]
+    rows = [("optimised, open-loop replay", v.replay.metrics, s["peak_tau"]),
+            ("optimised, LQI tracking", v.tracking.metrics,
+             np.max(np.abs(v.tracking.tau), axis=0).tolist()),
+            ("LQI step", v.lqi.metrics, v.lqi.metrics["peak_tau"])]
     lines = ["| method | T s | peak u mm | peak v mm | peak phi mrad | residual u mm | "
              "residual v mm | residual phi mrad | peak inputs (N m, N m, N) |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -131,14 +130,6 @@ def comparison_table(result):
                      f"{1e3 * pk['phi']:.4g} | {1e3 * rs['u']:.3g} | {1e3 * rs['v']:.3g} | "
                      f"{1e3 * rs['phi']:.3g} | " + ", ".join(f"{x:.4g}" for x in tau) + " |")
     return "\n".join(lines)
-
-
-def _history(model, d, label):
-    """A replay/tracking dict or an LQI step as the object the plotting functions take."""
-    prismatic = [model.coordinates[j] for j, _ in model.chain.prismatic]
-    return SimpleNamespace(t=np.asarray(d["t"]), tip=d["tip"], q=np.asarray(
-        d["q"] if "q" in d else d["result"].q), tau=np.asarray(d["tau"]),
-        coordinates=list(model.coordinates), metadata={"prismatic": prismatic}, label=label)
 
 
 def write_results(result, out):
@@ -151,7 +142,7 @@ def write_results(result, out):
     design ``tip_cases.png`` (every case's replay).
     """
     from .plots import plot_joints_and_inputs, plot_residuals, plot_tip_histories
-    from .simulate import tip_deformation
+    from .outputs import tip_deformation
 
     out = ensure_dir(out)
     s = result.summary
@@ -161,9 +152,9 @@ def write_results(result, out):
         traj.metadata["warning"] = "not converged or not confirmed by the replay: not a solution"
     files = {"trajectory": str(traj.save(out / name))}
     model, v = result.models[0], result.verifications[0]
-    series = {"optimised (CVODES replay, open loop)": _history(model, v.replay, "replay"),
-              "optimised + LQI tracking": _history(model, v.tracking, "tracking"),
-              f"LQI step, same T = {s['T']:.3g} s": _history(model, v.lqi, "lqi")}
+    series = {"optimised (CVODES replay, open loop)": v.replay,
+              "optimised + LQI tracking": v.tracking,
+              f"LQI step, same T = {s['T']:.3g} s": v.lqi}
     files["tip"] = str(plot_tip_histories(series, out / "tip.png", mark_time=s["T"],
                                           title=f"{model.name}: tip deformation, optimised "
                                                 f"vs LQI step (T marked)"))
@@ -172,8 +163,7 @@ def write_results(result, out):
                                            title="Distance from the static equilibrium (log)"))
     files["joints"] = str(plot_joints_and_inputs(series, out / "joints.png", mark_time=s["T"]))
     if len(result.models) > 1:
-        cases = {json.dumps(c): _history(m, ver.replay, "replay")
-                 for c, m, ver in zip(s["cases"], result.models, result.verifications)}
+        cases = {json.dumps(c): ver.replay for c, ver in zip(s["cases"], result.verifications)}
         files["tip_cases"] = str(plot_tip_histories(cases, out / "tip_cases.png",
                                                     mark_time=s["T"],
                                                     title="robust design: replay of each case"))

@@ -27,7 +27,8 @@ from .codegen import compile_function
 from .errors import OptimizationError
 from .io import atomic_path
 from .linearize import static_input
-from .simulate import _fast_functions, _tip_index
+from .outputs import tip_indices
+from .simulate import _fast_functions
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
            "Trajectory", "OptimizationError"]
@@ -443,7 +444,7 @@ def _energy_left(m, x_end, q_target):
 
 
 def _tip_rates(m, qd):
-    idx = _tip_index(m)
+    idx = tip_indices(m)
     return [sum(qd[i] for i in idx[k]) if idx[k] else 0 for k in ("u", "v", "phi")]
 
 
@@ -451,7 +452,7 @@ def _scales(m, rest):
     """Displacement scales: joints 1, modal deflections 1e-2 m, twists 1e-4 rad, or the
     static deflection at the start or the target where that is larger (an offset payload
     twists the link by 6e-4 rad at rest)."""
-    idx = _tip_index(m)
+    idx = tip_indices(m)
     qs = np.ones(m.nq)
     qs[m.flexible_index] = 1e-2
     qs[idx["phi"]] = 1e-4
@@ -477,7 +478,7 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
         for j, L in lengths:
             opti.subject_to(opti.bounded(limits.stroke_margin, Z[j, :], L - limits.stroke_margin))
         if limits.tip is not None:
-            g = _tip_index(m)
+            g = tip_indices(m)
             for k in ("u", "v"):
                 if g[k]:
                     tip = sum(Z[i, :] for i in g[k])

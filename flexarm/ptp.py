@@ -1,48 +1,64 @@
-"""The point-to-point task: a model, an LQI from a controller file, one closed-loop run."""
+"""The point-to-point task: a model, a controller (from a controller file or given), one run."""
 
-import numpy as np
-
-from .errors import ControllerError
-from .lqi import load_controller, lqi
+from .controller_files import controller_from_spec, load_controller
+from .controllers import as_controller
 from .model import load_model
 from .simulate import simulate
 
-__all__ = ["run_ptp", "build_ptp", "design_lqi", "simulate_task"]
+__all__ = ["run_ptp", "build_ptp", "design_controller", "simulate_task"]
 
 
-def design_lqi(model, spec):
-    """The LQI of a controller specification (its target and weights) designed on ``model``."""
-    return lqi(model, spec["target"], spec["Q"], spec["R"], rigid=spec["rigid"])
+def design_controller(model, spec):
+    """The controller of a controller file's specification designed on ``model``."""
+    return controller_from_spec(model, spec)
 
 
-def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None):
-    """Load the model and design the controller of a PTP task; returns (model, ctrl, spec)."""
+def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, task=None):
+    """Load the model and the controller of a PTP task; returns (model, controller, spec).
+
+    ``controller`` is a controller file (path or bundled name), designed on the model, or a
+    controller object (or callable ``u = f(t, q, qd)``) used as it is; the task (start,
+    target, tf, dt) is then the controller file ``task`` (default ``"lqi_paper"``).
+    """
     arm = load_model(model, overrides)
-    spec = load_controller(controller)
-    nj = arm.ntau
-    for key in ("start", "target"):
-        if len(spec[key]) != nj:
-            raise ControllerError(f"{spec['path']}: key '{key}' must give {nj} joint values.")
-        q = np.zeros(arm.nq)
-        q[:nj] = spec[key]
-        arm.check_q(q, f"the {key} of {spec['path']}")
-    ctrl = design_lqi(arm, spec)
+    if isinstance(controller, (str, bytes)) or hasattr(controller, "__fspath__"):
+        spec = load_controller(controller)
+        return arm, design_controller(arm, spec), spec
+    ctrl = as_controller(controller)
+    spec = load_controller(task or "lqi_paper")
+    ctrl.check_model(arm)
     return arm, ctrl, spec
 
 
-def simulate_task(model, spec, tf=None, dt=None, integrator="cvodes", rtol=1e-6, atol=1e-8):
-    """Design a controller file's controller on ``model`` and simulate its task; returns
-    (controller, SimulationResult)."""
-    ctrl = design_lqi(model, spec)
-    res = simulate(model, ctrl, spec["start"], tf or spec["tf"], dt or spec["dt"],
+def simulate_task(model, spec, tf=None, dt=None, integrator="cvodes", rtol=1e-6, atol=1e-8,
+                  controller=None):
+    """Simulate a controller file's task on ``model`` with its controller designed there (or
+    with ``controller`` as given); returns (controller, SimulationResult)."""
+    ctrl = design_controller(model, spec) if controller is None else as_controller(controller)
+    res = simulate(model, spec["start"], tf or spec["tf"], dt or spec["dt"], controller=ctrl,
                    integrator=integrator, rtol=rtol, atol=atol)
     res.metadata["controller_file"] = spec["path"]
     return ctrl, res
 
 
 def run_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, tf=None,
-            integrator="cvodes", rtol=1e-6, atol=1e-8, dt=None):
-    """Simulate a controller file's PTP task on a model; returns (model, ctrl, result)."""
-    arm, _, spec = build_ptp(model, controller, overrides)
-    ctrl, res = simulate_task(arm, spec, tf, dt, integrator, rtol, atol)
+            integrator="cvodes", rtol=1e-6, atol=1e-8, dt=None, task=None):
+    """Simulate a PTP task; returns (model, controller, SimulationResult).
+
+    Parameters
+    ----------
+    model : str or Path
+        Model file or bundled name.
+    controller : str, Path, Controller or callable
+        A controller file (any kind), or a controller object used as it is (its task from
+        the controller file ``task``).
+    overrides : dict, optional
+        Model overrides.
+    tf, dt : float, optional
+        Final time and output step (default: the task's).
+    integrator, rtol, atol
+        As for :func:`flexarm.simulate`.
+    """
+    arm, ctrl, spec = build_ptp(model, controller, overrides, task)
+    _, res = simulate_task(arm, spec, tf, dt, integrator, rtol, atol, controller=ctrl)
     return arm, ctrl, res

@@ -1,14 +1,27 @@
-"""Closed-loop simulation of the full nonlinear model with CasADi's SUNDIALS integrators.
+"""The one simulator: open loop, closed loop and tracking of the full nonlinear model.
 
-The state is [q; qd; z] with z' = q_j - q_jd, the integrals of the LQI. CVODES integrates the
-explicit ODE (BDF, Newton); IDAS the implicit DAE M(q) qdd - rhs = 0 with qdd algebraic. The
-stroke of every prismatic joint is watched: a run whose r leaves (0, L) ends at the crossing,
-located to 1e-6 s, with status ``"stroke_limit"``.
+The state is [q; qd; xc; tau_d] with xc the controller's own states and tau_d the drives'
+outputs (only when they are rate limited). A continuous law is part of the ODE that CVODES
+(BDF, Newton) or IDAS (the implicit DAE M(q) qdd - rhs = 0, qdd algebraic) integrates, with
+no Python call per step. A sampled law (``controller.sample_time``, or a Python callable) is
+evaluated every sample and held (zero-order hold), its states advanced by forward Euler, and
+the plant integrated by CVODES between samples.
+
+Drives saturate at ``limits["tau"]`` and, with ``limits["rate"]``, slew at most that fast:
+a continuous loop models the drive as a first-order current loop of ``DRIVE_TIME_CONSTANT``
+whose output rate is clipped; a sampled loop limits the step between samples. A
+rate-limited drive starts at the static input that holds q0 (the arm held at rest before
+t = 0).
+
+The stroke of every prismatic joint is watched: a run whose r leaves (0, L) ends at the
+crossing, located to 1e-6 s, with status ``"stroke_limit"``; an integrator failure ends it
+with status ``"integrator_failure"`` and the solver's flag.
 """
 
 import csv
 import io
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,71 +29,61 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .codegen import compile_function, last_library
-from .errors import SimulationError
+from .controllers import CallableController, as_controller, tracking
+from .errors import ControllerError, SimulationError
 from .io import atomic_path, versions
+from .outputs import Outputs, tip_deformation
+from .references import Reference, trajectory_reference
 
-__all__ = ["simulate", "SimulationResult", "tip_deformation"]
+__all__ = ["simulate", "SimulationResult", "tip_deformation", "DRIVE_TIME_CONSTANT"]
 
 CHUNK_S = 0.5  # the stroke is checked between chunks of this length
-
-
-def _tip_index(model):
-    """Indices of the modal coordinates whose sums are the tip's u, v, phi (last flexible link)."""
-    for link in reversed(model.chain.links):
-        if not link.flexible:
-            continue
-        seg = link.segments[0]
-        out = {"u": [], "v": [], "phi": []}
-        for (kind, plane), (shapes, sl) in seg.slices().items():
-            idx = list(range(sl.start, sl.stop))
-            if kind == "bend":
-                out["u" if plane == 0 else "v"] += idx
-            elif kind == "torsion":
-                out["phi"] += idx
-        return out
-    return {"u": [], "v": [], "phi": []}
-
-
-def tip_deformation(model, q):
-    """Tip deflections (u along the first bending plane, v the second) and twist phi of the
-    last flexible link: the sums of its modal coordinates (modes are 1 at the tip).
-    ``q`` is (nq,) or (nq, n_times)."""
-    q = np.asarray(q)
-    idx = _tip_index(model)
-    return {k: (q[v].sum(axis=0) if v else np.zeros(q.shape[1:])) for k, v in idx.items()}
+DRIVE_TIME_CONSTANT = 1e-3  # s: a rate-limited drive's current loop (continuous laws)
+MAX_SAMPLES_BYTES = 2 * 1024**3  # output histories larger than this are refused up front
 
 
 @dataclass
 class SimulationResult:
-    """Result of :func:`simulate`.
+    """Result of :func:`simulate` (and of every replay, tracking run and step response).
 
     Attributes
     ----------
     t : ndarray (n,)
     q, qd : ndarray (n, nq)
-    z : ndarray (n, nj)
-        Integral states.
+    xc : ndarray (n, n_c)
+        The controller's own states (integrals, observer, ...).
     tau : ndarray (n, nj)
-        Inputs at the output times.
+        The inputs the drives applied at the output times.
+    tau_command : ndarray (n, nj)
+        What the law asked for (before saturation and rate limits).
     tip : dict of ndarray
-        ``u``, ``v``, ``phi`` at the end effector.
+        ``u``, ``v``, ``phi`` of the last flexible link's tip (first and second bending plane,
+        twist; :func:`flexarm.outputs.tip_deformation`).
     energy : ndarray (n,)
         T + V.
     status : str
         ``"ok"``, ``"stroke_limit"`` or ``"integrator_failure"``.
     message : str
     stats : dict
-        Integrator statistics (steps, function and Jacobian evaluations).
+        Integrator statistics, the sample time and the drives' peak input and time saturated.
     wall_s : float
         Wall time of the integration (model building and compilation excluded).
+    coordinates : list of str
+    metadata : dict
+        Everything that produced the result: model, parameters, controller, reference,
+        limits, tolerances, versions.
+    outputs : dict of ndarray
+        Named sensor histories requested with ``outputs=``.
+    metrics : dict
+        Measures a study added (residuals, agreement with an NLP, ...).
     """
 
     t: np.ndarray
     q: np.ndarray
     qd: np.ndarray
-    z: np.ndarray
+    xc: np.ndarray
     tau: np.ndarray
+    tau_command: np.ndarray
     tip: dict
     energy: np.ndarray
     status: str
@@ -89,9 +92,12 @@ class SimulationResult:
     wall_s: float
     coordinates: list = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
 
     def summary(self):
-        """Scalars users compare: peak, final and RMS tip deformation, final q, max r."""
+        """Scalars users compare: peak, final and RMS tip deformation, final q, max r, the
+        drives' peak input and time saturated per joint."""
         out = {"status": self.status, "message": self.message, "wall_s": self.wall_s,
                "t_end": float(self.t[-1]) if self.t.size else 0.0,
                "final_q": dict(zip(self.coordinates, self.q[-1].tolist())) if self.t.size else {}}
@@ -101,113 +107,256 @@ class SimulationResult:
         out["peak_tip"] = {k: float(np.max(np.abs(v))) if v.size else 0.0 for k, v in self.tip.items()}
         out["final_tip"] = {k: float(v[-1]) if v.size else 0.0 for k, v in self.tip.items()}
         out["rms_tip"] = {k: float(np.sqrt(np.mean(v**2))) if v.size else 0.0 for k, v in self.tip.items()}
+        out["peak_tau"] = self.stats.get("peak_tau", [])
+        out["saturated_s"] = self.stats.get("saturated_s", [])
         out["stats"] = self.stats
         return out
 
     def arrays(self):
-        out = {"t": self.t, "q": self.q, "qd": self.qd, "z": self.z, "tau": self.tau,
-               "energy": self.energy}
+        """The histories as a dict of arrays (what :meth:`save` writes)."""
+        out = {"t": self.t, "q": self.q, "qd": self.qd, "xc": self.xc, "tau": self.tau,
+               "tau_command": self.tau_command, "energy": self.energy}
         out.update({f"tip_{k}": v for k, v in self.tip.items()})
+        out.update({f"out_{k}": v for k, v in self.outputs.items()})
         return out
 
     def save(self, path, csv_too=False):
         """Write NPZ (arrays + a JSON ``metadata`` string: parameters, controller, versions),
         atomically; with ``csv_too`` also a CSV of the histories beside it."""
         path = Path(path)
-        meta = dict(self.metadata, summary=self.summary(), coordinates=self.coordinates)
+        meta = dict(self.metadata, summary=self.summary(), coordinates=self.coordinates,
+                    metrics=self.metrics)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, metadata=np.array(json.dumps(meta)), **self.arrays())
+                np.savez_compressed(fh, metadata=np.array(json.dumps(meta, default=_plain)),
+                                    **self.arrays())
         if csv_too:
             buf = io.StringIO()
             w = csv.writer(buf)
+            joints = self.metadata.get("joint_names") or [f"{j}" for j in range(self.tau.shape[1])]
             names = (["t"] + self.coordinates + [f"{c}_dot" for c in self.coordinates]
-                     + [f"tau{j}" for j in range(self.tau.shape[1])] + ["tip_u", "tip_v", "tip_phi"])
+                     + [f"tau_{j}" for j in joints] + [f"tip_{k}" for k in self.tip])
             w.writerow(names)
             for k in range(self.t.size):
-                w.writerow([self.t[k], *self.q[k], *self.qd[k], *self.tau[k], self.tip["u"][k],
-                            self.tip["v"][k], self.tip["phi"][k]])
+                w.writerow([self.t[k], *self.q[k], *self.qd[k], *self.tau[k],
+                            *(v[k] for v in self.tip.values())])
             with atomic_path(path.with_suffix(".csv")) as tmp:
                 Path(tmp).write_text(buf.getvalue())
         return path
 
     @staticmethod
     def load(path):
+        """Read a file written by :meth:`save`."""
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["metadata"]))
-            tip = {k: data[f"tip_{k}"] for k in ("u", "v", "phi")}
+            tip = {k[4:]: data[k] for k in data.files if k.startswith("tip_")}
+            outs = {k[4:]: data[k] for k in data.files if k.startswith("out_")}
             s = meta.get("summary", {})
-            return SimulationResult(data["t"], data["q"], data["qd"], data["z"], data["tau"], tip,
-                                    data["energy"], s.get("status", ""), s.get("message", ""),
+            return SimulationResult(data["t"], data["q"], data["qd"], data["xc"], data["tau"],
+                                    data["tau_command"], tip, data["energy"],
+                                    s.get("status", ""), s.get("message", ""),
                                     s.get("stats", {}), s.get("wall_s", 0.0),
-                                    meta.get("coordinates", []), meta)
+                                    meta.get("coordinates", []), meta, outs,
+                                    meta.get("metrics", {}))
+
+
+def _plain(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return str(value)
 
 
 def _fast_functions(model, integrator):
-    """The model's parametric ODE (or implicit residual), compiled when a compiler exists."""
-    cache = model.dynamics.cache
-    key = ("fast", integrator)
-    if key in cache:
-        return cache[key]
-    dyn = model.dynamics
-    s = dyn.symbols
-    if integrator == "cvodes":
-        f = dyn.parametric["ode"]
-        x = ca.SX.sym("x", 2 * model.nq)
-        fun = ca.Function(f"{model.name}_ode", [x, s["tau"], s["p"]], [f(x, s["tau"], s["p"])],
-                          ["x", "tau", "p"], ["xdot"], {"cse": True})
-    else:
-        f = dyn.parametric["implicit"]
-        fun = ca.Function(f"{model.name}_implicit", [s["q"], s["qd"], s["qdd"], s["tau"], s["p"]],
-                          [f(s["q"], s["qd"], s["qdd"], s["tau"], s["p"])],
-                          ["q", "qd", "qdd", "tau", "p"], ["residual"], {"cse": True})
-    stats = {}
-    compiled = compile_function(fun, with_jacobian=False, stats=stats)
-    if compiled is not fun:
-        # the integrator's Newton matrix by differences of the compiled code (as SUNDIALS
-        # itself does by default); exact AD Jacobians stay available on model.dynamics
-        compiled = ca.external(compiled.name(), last_library(compiled.name()),
-                               {"enable_fd": True, "fd_method": "forward"})
-    cache[key] = (compiled, stats)
-    return cache[key]
+    """The model's compiled ODE (``"cvodes"``) or implicit residual (``"idas"``)."""
+    return model.dynamics.compiled("ode" if integrator == "cvodes" else "implicit")
 
 
-def _closed_loop(model, controller, integrator):
-    """MX expressions of the closed loop: (state, ode, alg, tau) for the chosen integrator."""
-    fun, _ = _fast_functions(model, integrator)
+# ---------------------------------------------------------------- argument checks
+def _positive(name, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) \
+            or not (math.isfinite(v) and v > 0):
+        raise SimulationError(f"{name} must be a positive finite number, got {v!r}.")
+    return float(v)
+
+
+def _limits(model, limits, controller):
+    """{"tau": ndarray or None, "rate": ndarray or None} from the call or the controller."""
+    merged = dict((controller.limits or {}) if controller is not None else {})
+    if limits is not None:
+        if not isinstance(limits, dict):
+            raise SimulationError(f"limits must be a dict with 'tau' and/or 'rate', got "
+                                  f"{type(limits).__name__}.")
+        merged.update(limits)
+    unknown = set(merged) - {"tau", "rate"}
+    if unknown:
+        raise SimulationError(f"unknown limits key {sorted(unknown)[0]!r} (known: tau, rate).")
+    out = {}
+    units = {"tau": "input bounds", "rate": "input rate bounds"}
+    for key in ("tau", "rate"):
+        value = merged.get(key)
+        if value is None:
+            out[key] = None
+            continue
+        arr = np.asarray(value, dtype=float).ravel()
+        if arr.size == 1:
+            arr = np.full(model.ntau, arr[0])
+        if arr.size != model.ntau or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+            raise SimulationError(f"limits['{key}'] ({units[key]}) must give {model.ntau} "
+                                  f"positive finite numbers, got {np.asarray(value).tolist()}.")
+        out[key] = arr
+    return out
+
+
+def _start(model, q0, qd0, reference):
     n, nj = model.nq, model.ntau
-    p = ca.DM(model.dynamics.parameter_values)
-    X = ca.MX.sym("X", 2 * n + nj)
-    x, z = X[: 2 * n], X[2 * n:]
-    xd = np.concatenate([controller.target_q, np.zeros(n)])
-    err = x[list(controller.state_index)] - ca.DM(xd[controller.state_index])
-    tau = -ca.mtimes(ca.DM(controller.K), ca.vertcat(err, z))
-    e = x[:nj] - ca.DM(controller.target_q[:nj])
-    if integrator == "cvodes":
-        xdot = fun(x, tau, p)
-        return {"x": X, "ode": ca.vertcat(xdot, e)}, tau, X, None
-    qdd = ca.MX.sym("qdd", n)
-    res = fun(x[:n], x[n:], qdd, tau, p)
-    return {"x": X, "z": qdd, "ode": ca.vertcat(x[n:], qdd, e), "alg": res}, tau, X, qdd
+    if isinstance(q0, str):
+        if q0 != "equilibrium":
+            raise SimulationError(f"q0 must be joint values, a full configuration or "
+                                  f"'equilibrium', not {q0!r}.")
+        if reference is None or reference.start is None:
+            raise SimulationError("q0='equilibrium' takes its joint values from the "
+                                  "reference's start; give a reference with a start, or q0 as "
+                                  "joint values.")
+        q = np.concatenate([reference.start, np.zeros(n - nj)])
+        q = model.static_equilibrium(model.check_q(q, "the start q0"))
+    else:
+        q = np.asarray(q0, dtype=float).ravel()
+        if q.size == nj:
+            q = np.concatenate([q, np.zeros(n - nj)])
+        q = model.check_q(q, "the start q0")
+    qd = np.zeros(n) if qd0 is None else model._vector(qd0, n, "qd0")
+    return q, qd
 
 
-def simulate(model, controller, q0, tf, dt, integrator="cvodes", rtol=1e-6, atol=1e-8,
-             qd0=None, max_steps=200000):
-    """Simulate the closed loop of the full nonlinear model.
+# ---------------------------------------------------------------- the closed loop (MX)
+class _Loop:
+    """The closed loop's expressions: state layout, law, drives and plant."""
+
+    def __init__(self, model, controller, feedforward, limits, integrator):
+        self.model, self.controller, self.ff, self.limits = model, controller, feedforward, limits
+        self.n, self.nj = model.nq, model.ntau
+        self.nc = controller.n_states if controller is not None else 0
+        self.nr = self.nj if limits["rate"] is not None else 0
+        self.integrator = integrator
+        self.p = ca.DM(model.dynamics.parameter_values)
+
+    def reference(self, t):
+        c = self.controller
+        return c.reference.expressions(t) if c is not None and c.reference is not None else None
+
+    def command(self, t, x, xc, noise=None):
+        """(u_cmd, xc_dot) as MX; ``noise`` is added to the controller's measurement."""
+        c, nj = self.controller, self.nj
+        u = ca.MX.zeros(nj)
+        xc_dot = ca.MX.zeros(self.nc)
+        if c is not None:
+            ref = self.reference(t)
+            if noise is not None:
+                y = c.measurement(x) + noise
+                u, xc_dot = c.feedback(t, y, xc, ref), c.update(t, y, xc, ref)
+            else:
+                u, xc_dot = c.law(t, x, xc, ref), c.state_derivative(t, x, xc, ref)
+            u = _column(u, nj, f"the law of {c.name!r}", "the model's joints")
+            xc_dot = _column(xc_dot, self.nc, f"the state derivative of {c.name!r}",
+                             "its n_states")
+        if self.ff is not None:
+            u = u + self.ff.expressions(t)["tau"]
+        return u, xc_dot
+
+    def saturate(self, u):
+        tau_max = self.limits["tau"]
+        if tau_max is None:
+            return u
+        return ca.fmin(ca.fmax(u, -ca.DM(tau_max)), ca.DM(tau_max))
+
+    def continuous(self):
+        """The DAE dict and a Function (t, X) -> (u_cmd, u_applied, Xdot explicit)."""
+        n, nj, nc, nr = self.n, self.nj, self.nc, self.nr
+        X = ca.MX.sym("X", 2 * n + nc + nr)
+        s, t0 = ca.MX.sym("s"), ca.MX.sym("t0")
+        t = t0 + s
+        x, xc, td = X[:2 * n], X[2 * n:2 * n + nc], X[2 * n + nc:]
+        u_cmd, xc_dot = self.command(t, x, xc)
+        u_sat = self.saturate(u_cmd)
+        if nr:
+            rate = ca.DM(self.limits["rate"])
+            td_dot = ca.fmin(ca.fmax((u_sat - td) / DRIVE_TIME_CONSTANT, -rate), rate)
+            u = td
+        else:
+            td_dot, u = ca.MX.zeros(0), u_sat
+        ode_fun, _ = _fast_functions(self.model, "cvodes")
+        xdot = ode_fun(x, u, self.p)
+        explicit = ca.vertcat(xdot, xc_dot, td_dot)
+        post = ca.Function("post", [s, t0, X], [u_cmd, u, explicit])
+        if self.integrator == "cvodes":
+            return {"x": X, "t": s, "p": t0, "ode": explicit}, post
+        res_fun, _ = _fast_functions(self.model, "idas")
+        qdd = ca.MX.sym("qdd", n)
+        alg = res_fun(x[:n], x[n:], qdd, u, self.p)
+        dae = {"x": X, "z": qdd, "t": s, "p": t0,
+               "ode": ca.vertcat(x[n:], qdd, xc_dot, td_dot), "alg": alg}
+        return dae, post
+
+
+def _column(expr, n, what, against):
+    """``expr`` as an n x 1 MX column, or one sentence saying what shape it has."""
+    try:
+        expr = ca.MX(expr)
+    except (NotImplementedError, TypeError, ValueError, RuntimeError):
+        raise ControllerError(f"{what} must return a CasADi MX expression or numbers, got "
+                              f"{type(expr).__name__}.") from None
+    if expr.shape == (1, n):
+        expr = expr.T
+    if expr.shape != (n, 1) and not (n == 0 and expr.numel() == 0):
+        raise ControllerError(f"{what} returns shape {expr.shape[0]}x{expr.shape[1]}, but "
+                              f"{against} need {n}x1.")
+    return expr
+
+
+# ---------------------------------------------------------------- the one entry point
+def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=None,
+             limits=None, integrator="cvodes", rtol=1e-6, atol=1e-8, qd0=None,
+             max_steps=200000, noise=None, seed=0, outputs=None):
+    """Simulate the full nonlinear model: open loop, closed loop or tracking.
 
     Parameters
     ----------
     model : flexarm.Model
-    controller : flexarm.lqi.LQIController
-    q0 : array_like
-        Start configuration (nq values, or n_j joint values with the modes at rest at zero).
+    q0 : array_like or "equilibrium"
+        Start configuration: nq values, or n_j joint values with the modes at zero
+        (undeformed, as in the paper's study), or ``"equilibrium"``: the static equilibrium
+        under gravity at the start of the controller's (or feedforward's) reference.
     tf, dt : float
         Final time and output step, s.
+    controller : Controller or callable, optional
+        A flexarm controller (continuous, or sampled when it has a ``sample_time``) or a
+        Python function ``u = f(t, q, qd)`` (run sampled every 1 ms). None: open loop.
+    reference : Reference or Trajectory, optional
+        Track this reference with ``controller`` (:func:`flexarm.tracking`).
+    feedforward : Trajectory or Reference, optional
+        An open-loop input added to the controller's (the whole input without one): an
+        optimised :class:`~flexarm.optimize.Trajectory` (its piecewise-constant input, then
+        its holding input) or a reference with a feedforward.
+    limits : dict, optional
+        ``{"tau": per-joint input bounds, "rate": per-joint input rate bounds}`` (N m or N,
+        N m/s or N/s); default the controller's own (from its file) or none.
     integrator : {"cvodes", "idas"}
+        IDAS needs a continuous law.
     rtol, atol : float
         The integrator's relative and absolute tolerances.
     qd0 : array_like, optional
-        Start rates (default zero); the integral states start at zero.
+        Start rates (default zero).
+    max_steps : int
+        The integrator's step limit per call.
+    noise : dict, optional
+        Seeded measurement noise of a sampled controller: ``{measurement name: std}``
+        (names in ``controller.measurement_names``), drawn every sample.
+    seed : int
+        Seed of the noise.
+    outputs : list of str, optional
+        Named sensors (:class:`flexarm.Outputs`) to record in ``result.outputs``.
 
     Returns
     -------
@@ -215,95 +364,344 @@ def simulate(model, controller, q0, tf, dt, integrator="cvodes", rtol=1e-6, atol
     """
     if integrator not in ("cvodes", "idas"):
         raise SimulationError(f"integrator must be 'cvodes' or 'idas', not {integrator!r}.")
-    for name, v in (("tf", tf), ("dt", dt), ("rtol", rtol), ("atol", atol)):
-        if not (np.isfinite(v) and v > 0):
-            raise SimulationError(f"{name} must be a positive finite number, got {v}.")
+    tf, dt = _positive("tf", tf), _positive("dt", dt)
+    rtol, atol = _positive("rtol", rtol), _positive("atol", atol)
     if dt > tf:
         raise SimulationError(f"dt ({dt} s) must not exceed tf ({tf} s).")
     n, nj = model.nq, model.ntau
-    q0 = np.asarray(q0, dtype=float).ravel()
-    if q0.size == nj:
-        q0 = np.concatenate([q0, np.zeros(n - nj)])
-    q0 = model.check_q(q0, "the start q0")
-    qd0 = np.zeros(n) if qd0 is None else model._vector(qd0, n, "qd0")
-    dae, tau_expr, X, qdd_sym = _closed_loop(model, controller, integrator)
-    tau_fun = ca.Function("tau", [X], [tau_expr])
-    opts = {"abstol": atol, "reltol": rtol, "max_num_steps": max_steps}
-    if integrator == "idas":
-        # every (re)start gets consistent accelerations from the explicit equations, so IDAS
-        # need not (and on restarts of stiff runs sometimes cannot) compute them itself
-        opts["calc_ic"] = False
-        opts["suppress_algebraic"] = True  # qdd carries the kHz torsion: no error test on it
+    samples = tf / dt + 1
+    if samples * (6 * n + 4 * nj) * 8 > MAX_SAMPLES_BYTES:
+        raise SimulationError(f"tf / dt = {tf / dt:.3g} output samples would need "
+                              f"{samples * (6 * n + 4 * nj) * 8 / 1024**3:.3g} GiB; raise dt or "
+                              "lower tf.")
+    controller = as_controller(controller)
+    if reference is not None:
+        if controller is None:
+            raise SimulationError("a reference needs a controller to follow it; pass an "
+                                  "open-loop input as feedforward= instead.")
+        controller = tracking(controller, reference)
+    if controller is not None:
+        controller.check_model(model)
+        if controller.sample_time is not None and controller.sample_time > tf:
+            raise SimulationError(f"the sample time {controller.sample_time:g} s exceeds tf = "
+                                  f"{tf:g} s.")
+    ff = None
+    if feedforward is not None:
+        ff = feedforward if isinstance(feedforward, Reference) else trajectory_reference(feedforward)
+        if not ff.has_feedforward or ff.nj != nj:
+            raise SimulationError(f"feedforward must be a Trajectory or a reference with an "
+                                  f"input for {nj} joints.")
+    lim = _limits(model, limits, controller)
+    ref_for_start = controller.reference if controller is not None and controller.reference \
+        is not None else ff
+    q0, qd0 = _start(model, q0, qd0, ref_for_start)
+    sampled = controller is not None and controller.sample_time is not None
+    if sampled and integrator != "cvodes":
+        raise SimulationError("a sampled controller runs with integrator='cvodes'.")
+    if noise and not sampled:
+        raise SimulationError("measurement noise needs a sampled controller (give it a "
+                              "sample_time): a continuous law cannot integrate white noise.")
+    sensor_fun = None
+    if outputs:
+        sensor_fun = Outputs(model)
+        for name in outputs:
+            sensor_fun.size(name)
+    loop = _Loop(model, controller, ff, lim, integrator)
+    opts = {"abstol": atol, "reltol": rtol, "max_num_steps": int(max_steps)}
     times = np.round(np.arange(0.0, tf + 0.5 * dt, dt) / dt) * dt
     times = times[times <= tf + 1e-12]
-    stroke = model.chain.prismatic
-    state = np.concatenate([q0, qd0, np.zeros(nj)])
-    alg_guess = None
-    if integrator == "idas":
-        alg_guess = np.array(model.dynamics.explicit(q0, qd0, np.array(tau_fun(state)).ravel())).ravel()
-    out = [state]
-    stats = {"nsteps": 0, "nfevals": 0, "nlinsetups": 0, "njevals": 0, "chunks": 0}
-    status, message = "ok", f"reached tf = {tf:g} s"
+    run = _run_sampled if sampled else _run_continuous
     t_start = time.perf_counter()
-    k = 0
-    steps_per_chunk = max(1, int(round(CHUNK_S / dt)))
-    while k < times.size - 1:
-        k_end = min(k + steps_per_chunk, times.size - 1)
-        grid = list(times[k + 1:k_end + 1] - times[k])
-        if alg_guess is not None:  # IDAS: consistent derivatives [qd; qdd; e] at the start
-            opts["init_xdot"] = list(np.concatenate(
-                [state[n:2 * n], alg_guess, state[:nj] - controller.target_q[:nj]]))
-        F = ca.integrator("closed_loop", integrator, dae, 0.0, grid, opts)
+    t, X, u_cmd, u_app, status, message, stats = run(loop, q0, qd0, times, opts, noise, seed)
+    wall = time.perf_counter() - t_start
+    return _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, message, stats,
+                   wall, q0, tf, dt, rtol, atol, integrator, outputs, sensor_fun)
+
+
+# ---------------------------------------------------------------- continuous loops
+def _chunks(times, breakpoints, tf):
+    """Chunk boundaries: every CHUNK_S, every breakpoint, and tf."""
+    bounds = set(np.arange(0.0, tf, CHUNK_S).tolist()) | {tf}
+    bounds |= {b for b in breakpoints if 0 < b < tf}
+    out = sorted(bounds)
+    merged = [out[0]]
+    for b in out[1:]:
+        if b - merged[-1] > 1e-9:
+            merged.append(b)
+    return merged
+
+
+def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
+    model, n = loop.model, loop.n
+    dae, post = loop.continuous()
+    idas = loop.integrator == "idas"
+    if idas:
+        # every (re)start gets consistent derivatives from the explicit equations, so IDAS
+        # need not (and on restarts of stiff runs sometimes cannot) compute them itself
+        opts = dict(opts, calc_ic=False, suppress_algebraic=True)
+    breakpoints = []
+    for ref in (loop.controller.reference if loop.controller else None, loop.ff):
+        if ref is not None:
+            breakpoints += list(ref.breakpoints)
+    tf = float(times[-1])
+    bounds = _chunks(times, breakpoints, tf)
+    x0c = loop.controller.initial_state(np.concatenate([q0, qd0])) if loop.controller else []
+    state = np.concatenate([q0, qd0, np.asarray(x0c, dtype=float).ravel()])
+    if loop.nr:  # rate-limited drives start holding the arm at q0 (at rest before t = 0)
+        state = np.concatenate([state, _holding_input(loop, q0)])
+    cache, stats = {}, _new_stats()
+    out_t, out_x = [0.0], [state]
+    stroke = model.chain.prismatic
+    status, message = "ok", f"reached tf = {tf:g} s"
+    k_out = 1
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        grid_abs = [tt for tt in times[k_out:] if tt <= b + 1e-12]
+        record = len(grid_abs)
+        if not grid_abs or abs(grid_abs[-1] - b) > 1e-12:
+            grid_abs = grid_abs + [b]
+        grid = tuple(round(g - a, 12) for g in grid_abs)
+        args = {"x0": state, "p": a}
+        if idas:  # a new IDAS each chunk, started with consistent derivatives
+            xdot = np.array(post(0.0, a, state)[2]).ravel()
+            args["z0"] = xdot[n:2 * n]
+            F = ca.integrator("closed_loop", "idas", dae, 0.0, list(grid),
+                              dict(opts, init_xdot=list(xdot)))
+        else:
+            F = cache.get(grid)
+            if F is None:
+                F = cache[grid] = ca.integrator("closed_loop", "cvodes", dae, 0.0, list(grid),
+                                                opts)
         try:
-            args = {"x0": state}
-            if alg_guess is not None:
-                args["z0"] = alg_guess
             res = F(**args)
         except RuntimeError as exc:
             status = "integrator_failure"
-            message = f"the {integrator.upper()} integration failed after t = {times[k]:.6g} s: " \
-                      f"{_solver_message(exc)}"
+            message = (f"the {loop.integrator.upper()} integration failed after t = {a:.6g} s: "
+                       f"{_solver_message(exc)}")
             break
-        chunk = np.array(res["xf"]).T
-        if alg_guess is not None:
-            last = chunk[-1]
-            alg_guess = np.array(model.dynamics.explicit(
-                last[:n], last[n:2 * n], np.array(tau_fun(last)).ravel())).ravel()
         _accumulate(stats, F.stats())
-        bad = _first_outside(chunk, stroke)
+        chunk = np.array(res["xf"]).T
+        bad = _first_outside(chunk[:record], stroke)
         if bad is not None:
             start = state if bad == 0 else chunk[bad - 1]
-            t0 = times[k] if bad == 0 else times[k + bad]
-            t_cross, last = _locate_crossing(dae, integrator, opts, start, t0, dt, stroke, alg_guess)
-            out.extend(chunk[:bad])
-            out.append(last)
-            times = np.concatenate([times[: k + bad + 1], [t_cross]])
+            t0 = a if bad == 0 else grid_abs[bad - 1]
+            dt_search = grid_abs[bad] - t0
+            t_cross, last = _locate_crossing(dae, loop.integrator, opts, start, t0, dt_search,
+                                             stroke, post if idas else None)
+            out_x.extend(chunk[:bad])
+            out_t.extend(grid_abs[:bad])
+            out_x.append(last)
+            out_t.append(t_cross)
             status = "stroke_limit"
             j, L = _which(last, stroke)
             message = (f"the protruding length {model.coordinates[j]} left the stroke (0, {L:g}) m "
                        f"at t = {t_cross:.6f} s")
             break
-        out.extend(chunk)
+        out_x.extend(chunk[:record])
+        out_t.extend(grid_abs[:record])
         state = chunk[-1]
-        k = k_end
-    wall = time.perf_counter() - t_start
-    Xs = np.array(out)
-    t = times[: Xs.shape[0]]
-    q, qd, z = Xs[:, :n], Xs[:, n:2 * n], Xs[:, 2 * n:]
-    tau = np.array(tau_fun.map(Xs.shape[0])(Xs.T)).T if Xs.shape[0] else np.zeros((0, nj))
-    energy_map = model.dynamics.energy.map(Xs.shape[0])
-    e = energy_map(q.T, qd.T)
+        k_out += record
+    X = np.array(out_x)
+    t = np.array(out_t)
+    if X.shape[0]:
+        cmd, app, _ = post.map(X.shape[0])(np.zeros((1, X.shape[0])), t[None, :], X.T)
+        u_cmd, u_app = np.array(cmd).T, np.array(app).T
+    else:
+        u_cmd = u_app = np.zeros((0, loop.nj))
+    return t, X, u_cmd, u_app, status, message, stats
+
+
+# ---------------------------------------------------------------- sampled loops
+def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
+    model, n, nj, nc = loop.model, loop.n, loop.nj, loop.nc
+    c = loop.controller
+    h = c.sample_time
+    tf = float(times[-1])
+    rng = np.random.default_rng(seed)
+    names = list(c.measurement_names or [])
+    sigma = None
+    if noise:
+        if not c.takes_measurement_noise:
+            raise SimulationError(f"the controller {c.name!r} has no measurement to add noise "
+                                  "to (write its law as feedback on measurement()).")
+        unknown = [k for k in noise if k not in names]
+        if unknown:
+            raise SimulationError(f"no measurement named {unknown[0]!r}; the controller "
+                                  f"measures {', '.join(names)}.")
+        sigma = np.array([float(noise.get(k, 0.0)) for k in names])
+        if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
+            raise SimulationError("measurement noise must be finite and non-negative.")
+    if isinstance(c, CallableController):
+        law = _callable_law(c, n, nj, tf, sigma, names, rng)
+    else:
+        law = _compiled_law(loop, h, sigma is not None)
+    ode_fun, _ = _fast_functions(model, "cvodes")
+    x, u = ca.MX.sym("x", 2 * n), ca.MX.sym("u", nj)
+    dae = {"x": x, "p": u, "ode": ode_fun(x, u, loop.p)}
+    x_state = np.concatenate([q0, qd0])
+    xc = np.asarray(c.initial_state(x_state), dtype=float).ravel() if nc else np.zeros(0)
+    samples = np.arange(0.0, tf - 1e-12, h)
+    events = sorted(set(np.round(np.concatenate([samples, times]), 12).tolist()) | {tf})
+    sample_set = set(np.round(samples, 12).tolist())
+    out_set = set(np.round(times, 12).tolist())
+    cache, stats = {}, _new_stats()
+    stats["law_calls"] = 0
+    out_t, out_x, out_cmd, out_app = [], [], [], []
+    stroke = model.chain.prismatic
+    status, message = "ok", f"reached tf = {tf:g} s"
+    u_cmd = None
+    u_app = _holding_input(loop, q0) if loop.limits["rate"] is not None else None
+    sat_count = np.zeros(nj)
+    tau_max, rate = loop.limits["tau"], loop.limits["rate"]
+    for i, t_ev in enumerate(events):
+        if t_ev in sample_set:
+            y_noise = rng.normal(0.0, sigma) if sigma is not None else None
+            u_cmd, xc_next = law(t_ev, x_state, xc, y_noise)
+            stats["law_calls"] += 1
+            target = u_cmd if tau_max is None else np.clip(u_cmd, -tau_max, tau_max)
+            if tau_max is not None:
+                sat_count += np.abs(u_cmd) > tau_max
+            if rate is not None and u_app is not None:
+                target = u_app + np.clip(target - u_app, -rate * h, rate * h)
+            u_app, xc = target, xc_next
+        if t_ev in out_set:
+            out_t.append(t_ev)
+            out_x.append(np.concatenate([x_state, xc]))
+            out_cmd.append(u_cmd)
+            out_app.append(u_app)
+        if i + 1 == len(events):
+            break
+        span = round(events[i + 1] - t_ev, 12)
+        F = cache.get(span)
+        if F is None:
+            F = cache[span] = ca.integrator("sampled", "cvodes", dae, 0.0, span, opts)
+        try:
+            nxt = np.array(F(x0=x_state, p=u_app)["xf"]).ravel()
+        except RuntimeError as exc:
+            status = "integrator_failure"
+            message = (f"the CVODES integration failed after t = {t_ev:.6g} s: "
+                       f"{_solver_message(exc)}")
+            break
+        _accumulate(stats, F.stats())
+        if _outside(nxt, stroke):
+            t_cross, last = _locate_crossing(dae, "cvodes", opts, x_state, t_ev, span, stroke,
+                                             None, p=u_app)
+            out_t.append(t_cross)
+            out_x.append(np.concatenate([last, xc]))
+            out_cmd.append(u_cmd)
+            out_app.append(u_app)
+            status = "stroke_limit"
+            j, L = _which(last, stroke)
+            message = (f"the protruding length {model.coordinates[j]} left the stroke (0, {L:g}) m "
+                       f"at t = {t_cross:.6f} s")
+            break
+        x_state = nxt
+    stats["sample_time"] = h
+    stats["saturated_s_exact"] = (sat_count * h).tolist()
+    return (np.array(out_t), np.array(out_x), np.array(out_cmd), np.array(out_app), status,
+            message, stats)
+
+
+def _holding_input(loop, q0):
+    """The static input at q0, within the input bounds: a rate-limited drive's output before
+    t = 0."""
+    from .linearize import static_input
+
+    u = static_input(loop.model, q0)
+    tau_max = loop.limits["tau"]
+    return u if tau_max is None else np.clip(u, -tau_max, tau_max)
+
+
+def _compiled_law(loop, h, with_noise):
+    """Function (t, x, xc[, noise]) -> (u_cmd, xc + h xc_dot) of a CasADi law."""
+    n, nc = loop.n, loop.nc
+    t, x, xc = ca.MX.sym("t"), ca.MX.sym("x", 2 * n), ca.MX.sym("xc", nc)
+    c = loop.controller
+    args = [t, x, xc]
+    if with_noise:
+        noise = ca.MX.sym("noise", len(c.measurement_names))
+        args.append(noise)
+        u, xc_dot = loop.command(t, x, xc, noise)
+    else:
+        u, xc_dot = loop.command(t, x, xc)
+    f = ca.Function("law", args, [u, xc + h * xc_dot])
+
+    def law(tv, xv, xcv, noise_v):
+        out = f(tv, xv, xcv, noise_v) if with_noise else f(tv, xv, xcv)
+        return np.array(out[0]).ravel(), np.array(out[1]).ravel()
+    return law
+
+
+def _callable_law(c, n, nj, tf, sigma, names, rng):
+    def law(tv, xv, xcv, noise_v):
+        meas = xv if noise_v is None else xv + noise_v
+        try:
+            u = np.asarray(c.function(tv, meas[:n].copy(), meas[n:].copy()), dtype=float).ravel()
+        except (TypeError, ValueError) as exc:
+            raise ControllerError(f"the controller function {c.name!r} failed at t = {tv:g} s "
+                                  f"({exc}).") from None
+        if u.size != nj:
+            raise ControllerError(f"the controller function {c.name!r} returned {u.size} "
+                                  f"values; the model has {nj} joints.")
+        if not np.all(np.isfinite(u)):
+            raise ControllerError(f"the controller function {c.name!r} returned a non-finite "
+                                  f"input at t = {tv:g} s.")
+        return u, xcv
+    return law
+
+
+# ---------------------------------------------------------------- result
+def _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, message, stats,
+            wall, q0, tf, dt, rtol, atol, integrator, outputs, sensor_fun):
+    n, nj = model.nq, model.ntau
+    m = X.shape[0]
+    q, qd = X[:, :n], X[:, n:2 * n]
+    xc = X[:, 2 * n:2 * n + loop.nc] if m else np.zeros((0, loop.nc))
+    e = model.dynamics.energy.map(m)(q.T, qd.T) if m else (np.zeros(0), np.zeros(0))
     energy = (np.array(e[0]) + np.array(e[1])).ravel()
+    u_app = np.asarray(u_app, dtype=float).reshape(m, nj)
+    u_cmd = np.asarray(u_cmd, dtype=float).reshape(m, nj)
     stats["integrator"] = integrator
     stats["rtol"], stats["atol"] = rtol, atol
+    stats["peak_tau"] = np.max(np.abs(u_app), axis=0).tolist() if m else [0.0] * nj
+    if "saturated_s_exact" in stats:
+        stats["saturated_s"] = stats.pop("saturated_s_exact")
+    elif lim["tau"] is not None and m:
+        stats["saturated_s"] = (np.sum(np.abs(u_cmd) > lim["tau"], axis=0) * dt).tolist()
+    else:
+        stats["saturated_s"] = [0.0] * nj
+    outs = {}
+    if outputs and m:
+        names = list(outputs)
+        qdd = np.array(model.dynamics.explicit.map(m)(q.T, qd.T, u_app.T)).T
+        f = sensor_fun.function(names).map(m)
+        y = np.array(f(q.T, qd.T, qdd.T)).T
+        col = 0
+        for name in names:
+            size = sensor_fun.size(name)
+            outs[name] = y[:, col] if size == 1 else y[:, col:col + size]
+            col += size
     meta = {
         "model": model.name, "model_file": str(model.path), "overrides": model.overrides,
-        "parameters": model.parameters, "controller": controller.to_dict(),
+        "parameters": model.parameters,
+        "controller": controller.to_dict() if controller is not None else None,
+        "feedforward": ff.to_dict() if ff is not None else None,
+        "limits": {k: (None if v is None else v.tolist()) for k, v in lim.items()},
         "q0": q0.tolist(), "tf": tf, "dt": dt, "versions": versions(),
-        "prismatic": [model.coordinates[j] for j, _ in stroke],
+        "prismatic": [model.coordinates[j] for j, _ in model.chain.prismatic],
+        "joint_names": list(model.joint_names), "tip_fields": Outputs(model).tip_fields,
     }
-    return SimulationResult(t, q, qd, z, tau, tip_deformation(model, q.T), energy, status,
-                            message, stats, wall, list(model.coordinates), meta)
+    ref = controller.reference if controller is not None else None
+    if ref is not None and ref.duration > 0:
+        meta["move_end_s"] = ref.duration
+    elif ff is not None:
+        meta["move_end_s"] = ff.duration
+    return SimulationResult(t, q, qd, xc, u_app, u_cmd, tip_deformation(model, q.T), energy,
+                            status, message, stats, wall, list(model.coordinates), meta, outs)
+
+
+# ---------------------------------------------------------------- integrator helpers
+def _new_stats():
+    return {"nsteps": 0, "nfevals": 0, "nlinsetups": 0, "njevals": 0, "chunks": 0}
 
 
 def _solver_message(exc):
@@ -340,20 +738,23 @@ def _first_outside(chunk, stroke):
     return None
 
 
-def _locate_crossing(dae, integrator, opts, start, t0, dt, stroke, alg_guess):
-    """Bisect the first time the stroke is left within (t0, t0 + dt]; returns (t, state at t)
-    with the state at the boundary's inside (never past it by more than 1e-6 s of motion)."""
-    lo, hi = 0.0, dt
+def _locate_crossing(dae, integrator, opts, start, t0, span, stroke, post, p=None):
+    """Bisect the first time the stroke is left within (t0, t0 + span]; returns (t, state at
+    t) with the state at the boundary's inside (never past it by more than 1e-6 s of motion).
+    ``p`` is the integrator's parameter (default: the chunk start t0 of a continuous loop)."""
+    lo, hi = 0.0, span
     last_inside = start
     opts = {k: v for k, v in opts.items() if k != "init_xdot"}
-    if alg_guess is not None:
-        opts["calc_ic"] = True
+    par = t0 if p is None else p
+    args = {"x0": start, "p": par}
+    if post is not None:  # IDAS: consistent derivatives at the start of every bisection run
+        xdot = np.array(post(0.0, t0, start)[2]).ravel()
+        n = (dae["z"].shape[0])
+        args["z0"] = xdot[n:2 * n]
+        opts["init_xdot"] = list(xdot)
     while hi - lo > 1e-6:
         mid = 0.5 * (lo + hi)
         F = ca.integrator("crossing", integrator, dae, 0.0, mid, opts)
-        args = {"x0": start}
-        if alg_guess is not None:
-            args["z0"] = alg_guess
         x = np.array(F(**args)["xf"]).ravel()
         if _outside(x, stroke):
             hi = mid

@@ -17,8 +17,8 @@ from pathlib import Path
 
 from .errors import ModelFileError, OverrideError
 
-__all__ = ["MODELS_DIR", "resolve_model_path", "read_model_file", "read_toml", "apply_overrides",
-           "parse_value"]
+__all__ = ["MODELS_DIR", "Field", "resolve_model_path", "read_model_file", "read_toml",
+           "validate_table", "apply_overrides", "parse_value"]
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 _LINK = re.compile(r"^link([1-9][0-9]*)$")
@@ -244,7 +244,8 @@ def _validate_table(where, prefix, table, schema):
     for key in table:
         if key not in schema:
             known = ", ".join(sorted(schema))
-            raise ModelFileError(f"{where}: unknown key '{prefix}.{key}' (known keys: {known}).")
+            dotted = f"{prefix}.{key}" if prefix else key
+            raise ModelFileError(f"{where}: unknown key '{dotted}' (known keys: {known}).")
     out = {}
     for key, field in schema.items():
         dotted = f"{prefix}.{key}" if prefix else key
@@ -414,3 +415,15 @@ def parse_value(text):
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+
+
+def validate_table(where, prefix, table, schema, error=ModelFileError):
+    """Check one table of a TOML file against a schema of :class:`Field` (every key known,
+    typed and, where required, present); returns its cleaned, defaulted copy or raises
+    ``error`` with one sentence naming the file and the key. Controller files use it too."""
+    try:
+        return _validate_table(where, prefix, table, schema)
+    except ModelFileError as exc:
+        if error is ModelFileError:
+            raise
+        raise error(str(exc)) from None

@@ -167,14 +167,14 @@ def _prepare(model_spec, controller_spec):
     """Build (once per process) the base model, its derived equations, the rigid design model
     and the compiled ODE; every case with the same structure reuses them."""
     from .linearize import reduced_dynamics
-    from .lqi import load_controller
+    from .controller_files import load_controller
     from .model import load_model
     from .simulate import _fast_functions
 
     key = (str(model_spec), str(controller_spec))
     if key not in _WORKERS:
         base, spec = load_model(model_spec), load_controller(controller_spec)
-        reduced_dynamics(base, spec["rigid"])
+        reduced_dynamics(base, spec.get("rigid", False))
         _fast_functions(base, "cvodes")
         _WORKERS[key] = (base, spec)
     return _WORKERS[key]
@@ -255,7 +255,7 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
         raise SweepError(f"executor must be 'process' or 'dask', not {executor!r}.")
     # validate every case before anything runs: a bad key stops the sweep, a bad value is a case
     from .errors import OverrideError
-    from .lqi import load_controller
+    from .controller_files import load_controller
     from .spec import apply_overrides, read_model_file
 
     base_raw = read_model_file(model)[0]

@@ -101,16 +101,17 @@ def bench_ptp(repeat):
     for label, ov in cases:
         model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
         for integ in ("cvodes", "idas"):
-            simulate(model, ctrl, spec["start"], 0.01, 0.002, integrator=integ)  # compile/warm
+            simulate(model, spec["start"], 0.01, 0.002, controller=ctrl, integrator=integ)  # compile/warm
             walls, steps = [], 0
             for _ in range(repeat):
-                res = simulate(model, ctrl, spec["start"], spec["tf"], spec["dt"], integrator=integ)
+                res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
+                               integrator=integ)
                 walls.append(res.wall_s)
                 steps = res.stats["nsteps"]
             row(f"PTP {label}, {integ.upper()}", statistics.median(walls), "s",
                 f"{steps} steps, status {res.status}")
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
-    res = simulate(model, ctrl, spec["start"], spec["tf"], spec["dt"])
+    res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
     row("PTP centred, CVODES, link3.structural_damping = 0", res.wall_s, "s",
         f"{res.stats['nsteps']} steps, status {res.status}")
 

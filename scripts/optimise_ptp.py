@@ -78,26 +78,26 @@ def main(argv=None):
     lines = ["| design | payload | method | residual u mm | residual v mm | residual phi mrad | "
              "peak inputs (N m, N m, N) |", "|---|---|---|---|---|---|---|"]
     lines.append(_row("optimised, centred", "centred", "open loop (CVODES replay)",
-                      v.replay["residual_tip"], s["peak_tau"]))
-    lines.append(_row("optimised, centred", "centred", "LQI tracking", v.tracking["residual_tip"],
-                      abs(v.tracking["tau"]).max(axis=0)))
-    lines.append(_row("optimised, centred", "offset", "LQI tracking", cross["residual_tip"],
-                      abs(cross["tau"]).max(axis=0)))
+                      v.replay.metrics["residual_tip"], s["peak_tau"]))
+    lines.append(_row("optimised, centred", "centred", "LQI tracking", v.tracking.metrics["residual_tip"],
+                      abs(v.tracking.tau).max(axis=0)))
+    lines.append(_row("optimised, centred", "offset", "LQI tracking", cross.metrics["residual_tip"],
+                      abs(cross.tau).max(axis=0)))
     vo = offset.verifications[0]
     lines.append(_row("optimised, offset", "offset", "open loop (CVODES replay)",
-                      vo.replay["residual_tip"], offset.summary["peak_tau"]))
-    lines.append(_row("optimised, offset", "offset", "LQI tracking", vo.tracking["residual_tip"],
-                      abs(vo.tracking["tau"]).max(axis=0)))
+                      vo.replay.metrics["residual_tip"], offset.summary["peak_tau"]))
+    lines.append(_row("optimised, offset", "offset", "LQI tracking", vo.tracking.metrics["residual_tip"],
+                      abs(vo.tracking.tau).max(axis=0)))
     if robust is not None:
         for name, ver in zip(("centred", "offset"), robust.verifications):
             lines.append(_row("robust (both payloads)", name, "open loop (CVODES replay)",
-                              ver.replay["residual_tip"], robust.summary["peak_tau"]))
+                              ver.replay.metrics["residual_tip"], robust.summary["peak_tau"]))
             lines.append(_row("robust (both payloads)", name, "LQI tracking",
-                              ver.tracking["residual_tip"], abs(ver.tracking["tau"]).max(axis=0)))
-    lines.append(_row("LQI step", "centred", "closed loop", v.lqi["residual_tip"],
-                      v.lqi["peak_tau"]))
-    lines.append(_row("LQI step", "offset", "closed loop", step_off["residual_tip"],
-                      step_off["peak_tau"]))
+                              ver.tracking.metrics["residual_tip"], abs(ver.tracking.tau).max(axis=0)))
+    lines.append(_row("LQI step", "centred", "closed loop", v.lqi.metrics["residual_tip"],
+                      v.lqi.metrics["peak_tau"]))
+    lines.append(_row("LQI step", "offset", "closed loop", step_off.metrics["residual_tip"],
+                      step_off.metrics["peak_tau"]))
     designs = [centred, offset] + ([robust] if robust is not None else [])
     verdicts = "\n".join(f"- {name}: **{d.summary['status']}** ({d.summary['message']}); IPOPT "
                          f"{d.summary['nlp_iterations']} iterations, {d.summary['solve_s']:.1f} s"

@@ -10,11 +10,12 @@ import pytest
 
 from flexarm import StateError
 from flexarm.linearize import linearize, reduced_dynamics
+from flexarm import load_controller, lqi
 from flexarm.errors import ControllerError
-from flexarm.lqi import load_controller, lqi
 from flexarm.paper import check_statements
 from flexarm.ptp import run_ptp
-from flexarm.simulate import SimulationResult, simulate, tip_deformation
+from flexarm.outputs import tip_deformation
+from flexarm.simulate import SimulationResult, simulate
 
 PAPER = load_controller("lqi_paper")
 TARGET = PAPER["target"]
@@ -119,7 +120,7 @@ def test_cvodes_and_idas_agree_within_the_tolerance_asked(spherical_offset):
     tip histories agree within 1e-5 of their peaks (global error ~ 100x the local tolerance
     over ~10^4 steps of a stiff, lightly damped system)."""
     ctrl = lqi(spherical_offset, TARGET, PAPER["Q"], PAPER["R"])
-    runs = [simulate(spherical_offset, ctrl, PAPER["start"], 1.0, 0.002, integrator=i,
+    runs = [simulate(spherical_offset, PAPER["start"], 1.0, 0.002, controller=ctrl, integrator=i,
                      rtol=1e-8, atol=1e-10) for i in ("cvodes", "idas")]
     for res in runs:
         assert res.status == "ok", res.message
@@ -132,7 +133,7 @@ def test_leaving_the_stroke_ends_the_run_there(spherical):
     """Aimed at r = 0.74 m the LQI overshoots past L3 = 0.77 m: status stroke_limit, the time
     of the crossing, and no state outside the stroke in the result."""
     ctrl = lqi(spherical, [np.pi / 2, np.pi / 3, 0.74], PAPER["Q"], PAPER["R"])
-    res = simulate(spherical, ctrl, PAPER["start"], 5.0, 0.002)
+    res = simulate(spherical, PAPER["start"], 5.0, 0.002, controller=ctrl)
     assert res.status == "stroke_limit"
     assert "left the stroke (0, 0.77) m at t = " in res.message
     assert 0.0 < res.t[-1] < 1.0
@@ -156,11 +157,11 @@ def test_result_file_records_parameters_controller_and_versions(paper_runs, tmp_
 def test_bad_simulation_arguments(spherical):
     ctrl = lqi(spherical, TARGET, PAPER["Q"], PAPER["R"])
     with pytest.raises(StateError, match="outside the stroke"):
-        simulate(spherical, ctrl, [0, 0, 0.8], 1.0, 0.01)
+        simulate(spherical, [0, 0, 0.8], 1.0, 0.01, controller=ctrl)
     with pytest.raises(ValueError, match="integrator must be"):
-        simulate(spherical, ctrl, PAPER["start"], 1.0, 0.01, integrator="rk4")
+        simulate(spherical, PAPER["start"], 1.0, 0.01, controller=ctrl, integrator="rk4")
     with pytest.raises(ValueError, match="tf must be a positive"):
-        simulate(spherical, ctrl, PAPER["start"], np.inf, 0.01)
+        simulate(spherical, PAPER["start"], np.inf, 0.01, controller=ctrl)
 
 
 def run_cli(*args):
@@ -204,7 +205,7 @@ def test_an_integrator_failure_is_a_status_with_the_solvers_message(spherical):
     """CVODES allowed 50 steps per chunk cannot cover the step response: the run ends with
     status integrator_failure, SUNDIALS' own flag in the message, and the states it reached."""
     ctrl = lqi(spherical, TARGET, PAPER["Q"], PAPER["R"])
-    res = simulate(spherical, ctrl, PAPER["start"], 1.0, 0.002, max_steps=50)
+    res = simulate(spherical, PAPER["start"], 1.0, 0.002, controller=ctrl, max_steps=50)
     assert res.status == "integrator_failure"
     assert "CV_TOO_MUCH_WORK" in res.message and "after t = 0 s" in res.message
     assert res.t.size == res.q.shape[0] >= 1 and np.all(np.isfinite(res.q))

@@ -50,11 +50,11 @@ def test_the_replay_agrees_with_the_nlp_and_respects_the_limits(small):
     excite ringing that 1/8-s collocation polynomials cannot follow); the next test shows that
     error falling as the grid is refined."""
     model, traj, limits, rep = small
-    assert rep["grid_error"]["joints"] < 1e-3
-    rates = np.max(np.abs(rep["qd"][:, :3]), axis=0)
+    assert rep.metrics["grid_error"]["joints"] < 1e-3
+    rates = np.max(np.abs(rep.qd[:, :3]), axis=0)
     assert np.all(rates <= 1.01 * np.array(limits.rate))
-    assert rep["q"][:, 2].min() >= limits.stroke_margin - 1e-3
-    assert rep["q"][:, 2].max() <= 0.77 - limits.stroke_margin + 1e-3
+    assert rep.q[:, 2].min() >= limits.stroke_margin - 1e-3
+    assert rep.q[:, 2].max() <= 0.77 - limits.stroke_margin + 1e-3
 
 
 def test_the_replay_disagreement_falls_as_the_grid_is_refined(small):
@@ -67,7 +67,7 @@ def test_the_replay_disagreement_falls_as_the_grid_is_refined(small):
     assert fine.status == "ok", fine.message
     rep_fine = replay(model, fine)
     for key in ("joints", "u", "v", "phi"):
-        assert rep_fine["grid_error"][key] < 0.5 * rep["grid_error"][key], key
+        assert rep_fine.metrics["grid_error"][key] < 0.5 * rep.metrics["grid_error"][key], key
 
 
 def test_collocation_and_multiple_shooting_agree_on_a_rigid_problem():
@@ -149,9 +149,9 @@ def test_lqi_tracking_on_the_design_model_follows_the_nlp(small):
     ctrl = lqi(model, TARGET, np.r_[np.full(3, 0.1), np.zeros(3), np.full(3, 10.0)],
                np.full(3, 1e-6))
     tr = track(model, ctrl, traj)
-    assert tr["grid_error"]["joints"] < 1e-3
-    late = rep["t"] <= traj.T
-    correction = np.abs(tr["tau"][late] - rep["tau"][late]).max()
+    assert tr.metrics["grid_error"]["joints"] < 1e-3
+    late = rep.t <= traj.T
+    correction = np.abs(tr.tau[late] - rep.tau[late]).max()
     assert correction < 0.05 * np.abs(traj.tau).max()
 
 
@@ -177,7 +177,7 @@ def test_a_worst_case_design_over_two_payloads():
     traj = optimize_ptp(model, START, TARGET, T=1.0, N=12, cases=cases, robust="worst",
                         objective=Objective(effort=1.0, vibration=10.0))
     assert traj.status == "ok", traj.message
-    ends = [replay(model.with_overrides(c), traj, index=i)["end_error"]
+    ends = [replay(model.with_overrides(c), traj, index=i).metrics["end_error"]
             for i, c in enumerate(cases)]
     assert ends[0] < 1e-3 and ends[1] < 5e-3, ends
     assert np.abs(traj.targets[0] - traj.targets[1]).max() > 1e-4  # really two models
@@ -244,6 +244,23 @@ def test_an_lqi_step_that_leaves_the_stroke_is_reported_not_measured(spherical):
     paper = load_controller("lqi_paper")
     ctrl = lqi(spherical, [np.pi / 2, np.pi / 3, 0.74], paper["Q"], paper["R"])
     step = lqi_step(spherical, ctrl, paper["start"], T=1.5, rtol=1e-6, atol=1e-8)
-    assert step["status"] == "stroke_limit" and "left the stroke" in step["message"]
-    assert all(np.isnan(v) for v in step["residual_tip"].values())
-    assert step["peak_tip"]["v"] > 1e-3 and len(step["peak_tau"]) == 3
+    assert step.status == "stroke_limit" and "left the stroke" in step.message
+    assert all(np.isnan(v) for v in step.metrics["residual_tip"].values())
+    assert step.metrics["peak_tip"]["v"] > 1e-3 and len(step.metrics["peak_tau"]) == 3
+
+
+def test_tracking_the_optimised_trajectory_reproduces_the_open_loop_replay(small):
+    """On the model it was optimised on, the LQI tracking the trajectory (its states as the
+    reference, its input as feedforward) only corrects the replay's own small departure from
+    the NLP: the tip histories of tracking and replay agree within the replay's disagreement
+    with the NLP at the interval ends (plus 10 %), and the joints within 1e-3."""
+    model, traj, _, rep = small
+    ctrl = lqi(model, TARGET, np.r_[np.full(3, 0.1), np.zeros(3), np.full(3, 10.0)],
+               np.full(3, 1e-6))
+    tr = track(model, ctrl, traj)
+    assert tr.status == rep.status == "ok"
+    np.testing.assert_allclose(tr.t, rep.t)
+    assert np.max(np.abs(tr.q[:, :3] - rep.q[:, :3])) < 1e-3
+    for k in ("u", "v", "phi"):
+        bound = 1.1 * rep.metrics["grid_error"][k] + 1e-12
+        assert np.max(np.abs(tr.tip[k] - rep.tip[k])) < bound, k

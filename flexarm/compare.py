@@ -1,0 +1,234 @@
+"""Compare controllers on one manoeuvre: a table and overlaid figures.
+
+Every controller runs the same task (start, target, tf, dt: the first controller file's, or
+``task``) on the same model. Each row gives, for the tip's u, v and phi, the peak, the RMS,
+the settling time (2 % of the peak about the static equilibrium at the target) and the
+residual vibration after the move (the largest distance from that equilibrium after
+``move_time``), and for each joint the peak and RMS input and the time the drive saturated.
+"""
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .controller_files import controller_from_spec, load_controller
+from .controllers import Controller, as_controller
+from .errors import ControllerError
+from .io import ensure_dir, versions, write_text_atomic
+from .model import load_model
+from .outputs import TIP_KEYS, tip_deformation
+from .simulate import simulate
+
+__all__ = ["compare", "comparison_rows", "json_safe", "SETTLING_FRACTION"]
+
+SETTLING_FRACTION = 0.02
+
+
+def _settling(t, x, final, fraction=SETTLING_FRACTION):
+    """First time after which |x - final| stays within ``fraction`` of max |x - x(0)|."""
+    scale = np.max(np.abs(x - x[0])) if x.size else 0.0
+    if scale == 0:
+        return 0.0
+    outside = np.nonzero(np.abs(x - final) > fraction * scale)[0]
+    if outside.size == 0:
+        return float(t[0])
+    return float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else float("nan")
+
+
+def comparison_rows(model, results, move_time):
+    """One dict per result: status, tip peaks, RMS, settling times and residuals (SI units,
+    names with units), inputs' peak and RMS and time saturated per joint."""
+    rows = []
+    q_t = None
+    for label, res in results.items():
+        target = res.metadata.get("controller", {}) or {}
+        ref = (target.get("reference") or {}).get("target")
+        q_t = np.zeros(model.nq)
+        q_t[:model.ntau] = ref if ref is not None else res.q[-1, :model.ntau]
+        static = tip_deformation(model, model.static_equilibrium(q_t))
+        row = {"controller": label, "kind": (target or {}).get("kind", "open loop"),
+               "status": res.status, "message": res.message, "wall_s": res.wall_s}
+        late = res.t > move_time + 1e-12
+        for k in TIP_KEYS:
+            x = np.asarray(res.tip[k])
+            unit = "rad" if k == "phi" else "m"
+            row[f"peak_tip_{k}_{unit}"] = float(np.max(np.abs(x))) if x.size else float("nan")
+            row[f"rms_tip_{k}_{unit}"] = float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
+            row[f"settling_{k}_s"] = _settling(res.t, x, static[k]) if x.size else float("nan")
+            row[f"residual_tip_{k}_{unit}"] = (float(np.max(np.abs(x[late] - static[k])))
+                                              if late.any() and res.status == "ok"
+                                              else float("nan"))
+        units = ["N" if j.type == "prismatic" else "N_m" for j in model.chain.joints]
+        for j, name in enumerate(model.joint_names):
+            tau = res.tau[:, j]
+            row[f"peak_tau_{name}_{units[j]}"] = float(np.max(np.abs(tau))) if tau.size else 0.0
+            row[f"rms_tau_{name}_{units[j]}"] = float(np.sqrt(np.mean(tau**2))) if tau.size else 0.0
+            row[f"saturated_{name}_s"] = float(res.stats["saturated_s"][j])
+        rows.append(row)
+    return rows
+
+
+def json_safe(value):
+    """``value`` with every non-finite float replaced by None (strict JSON)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def _markdown(rows, model, move_time):
+    tip_cols = [("peak", "peak"), ("residual", "residual")]
+    head = ["controller", "status"]
+    for kind, _ in tip_cols:
+        head += [f"{kind} u mm", f"{kind} v mm", f"{kind} phi mrad"]
+    head += ["settling u/v/phi s", "peak input", "RMS input", "saturated s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    names = model.joint_names
+    units = ["N" if j.type == "prismatic" else "N_m" for j in model.chain.joints]
+
+    def f(x, scale=1e3, digits=3):
+        return "–" if x is None or not np.isfinite(x) else f"{scale * x:.{digits}g}"
+
+    for r in rows:
+        cells = [r["controller"], r["status"]]
+        for kind, _ in tip_cols:
+            cells += [f(r[f"{kind}_tip_u_m"]), f(r[f"{kind}_tip_v_m"]), f(r[f"{kind}_tip_phi_rad"])]
+        cells.append("/".join(f(r[f"settling_{k}_s"], 1, 3) for k in TIP_KEYS))
+        cells.append(", ".join(f(r[f"peak_tau_{n}_{u}"], 1, 4) for n, u in zip(names, units)))
+        cells.append(", ".join(f(r[f"rms_tau_{n}_{u}"], 1, 4) for n, u in zip(names, units)))
+        cells.append(", ".join(f(r[f"saturated_{n}_s"], 1, 3) for n in names))
+        lines.append("| " + " | ".join(cells) + " |")
+    unit_text = ", ".join(u.replace("_", " ") for u in units)
+    return ("\n".join(lines) + f"\n\nInputs per joint ({', '.join(names)}) in {unit_text}; "
+            f"residual after the move time {move_time:g} s.\n")
+
+
+def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None,
+            move_time=None, limits=None, overrides=None, task=None, integrator="cvodes",
+            rtol=1e-6, atol=1e-8, plots=True, progress=False):
+    """Run one manoeuvre with several controllers and compare them.
+
+    Parameters
+    ----------
+    model : str, Path or Model
+        The model (file, bundled name or a loaded model).
+    controllers : sequence or dict
+        Controller files (designed on the model) or controller objects (used as they are);
+        a dict maps labels to them.
+    tf : float, optional
+        Final time (default: the task's).
+    out : str or Path, optional
+        Folder for ``comparison.md``, ``comparison.csv``, ``comparison.json`` and the figures
+        ``tip.png``, ``residual.png``, ``joints.png``; nothing is written without one.
+    move_time : float, optional
+        Time after which the residual vibration is measured: default the longest reference
+        among the controllers (a smooth or shaped move), or half of tf when all are steps.
+    limits : dict, optional
+        Drive limits for every run (``{"tau": [...], "rate": [...]}``), overriding the
+        controllers' own.
+    overrides : dict, optional
+        Model overrides.
+    task : str or Path, optional
+        The controller file whose start, target, tf and dt are the manoeuvre (default: the
+        first controller file's, else ``"lqi_paper"``).
+
+    Returns
+    -------
+    dict
+        ``rows`` (one per controller, each with ``status``), ``results`` (label ->
+        SimulationResult), ``move_time``, ``task``, ``files``.
+    """
+    arm = model if hasattr(model, "coordinates") else load_model(model, overrides)
+    items = list(controllers.items()) if isinstance(controllers, dict) else [
+        (None, c) for c in controllers]
+    if not items:
+        raise ControllerError("compare needs at least one controller.")
+    files = [c for _, c in items if isinstance(c, (str, Path))]
+    spec = load_controller(task or (files[0] if files else "lqi_paper"))
+    built = {}
+    for label, c in items:
+        if isinstance(c, (str, Path)):
+            s = load_controller(c)
+            ctrl = controller_from_spec(arm, s)
+            if np.max(np.abs(np.subtract(s["target"], spec["target"]))) > 1e-9 or \
+                    np.max(np.abs(np.subtract(s["start"], spec["start"]))) > 1e-9:
+                raise ControllerError(f"{s['path']}: its start and target differ from the "
+                                      f"manoeuvre's ({spec['path']}); a comparison needs one "
+                                      "manoeuvre.")
+            label = label or s["name"]
+        else:
+            ctrl = as_controller(c)
+            if isinstance(ctrl, Controller):
+                ctrl.check_model(arm)
+            label = label or ctrl.name
+        if label in built:
+            label = f"{label} ({len(built) + 1})"
+        built[label] = ctrl
+    tf = tf or spec["tf"]
+    if move_time is None:
+        durations = [c.reference.duration for c in built.values()
+                     if getattr(c, "reference", None) is not None and c.reference.duration > 0]
+        move_time = max(durations) if durations else tf / 2
+    if not (isinstance(move_time, (int, float)) and 0 < move_time < tf):
+        raise ControllerError(f"the move time must lie in (0, tf = {tf:g}) s, got {move_time!r}.")
+    results = {}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(built), desc="compare", unit="controller")
+    for label, ctrl in built.items():
+        results[label] = simulate(arm, spec["start"], tf, spec["dt"], controller=ctrl,
+                                  limits=limits, integrator=integrator, rtol=rtol, atol=atol)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    rows = comparison_rows(arm, results, move_time)
+    summary = {"rows": rows, "results": results, "move_time": move_time, "task": spec["path"],
+               "files": {}}
+    if out is not None:
+        summary["files"] = _write(arm, results, rows, move_time, spec, tf, limits, Path(out),
+                                  plots)
+    return summary
+
+
+def _write(model, results, rows, move_time, spec, tf, limits, out, plots):
+    out = ensure_dir(out)
+    files = {}
+    text = (f"# Controllers compared on {model.name}\n\nManoeuvre of `{spec['path']}`: "
+            f"{spec['start']} -> {spec['target']}, tf = {tf:g} s.\n\n"
+            + _markdown(rows, model, move_time))
+    files["table"] = str(write_text_atomic(out / "comparison.md", text))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    for r in rows:
+        w.writerow(r)
+    files["csv"] = str(write_text_atomic(out / "comparison.csv", buf.getvalue()))
+    record = {"model": model.name, "parameters": model.parameters, "task": spec["path"],
+              "tf": tf, "move_time": move_time, "limits": limits, "versions": versions(),
+              "controllers": {k: r.metadata["controller"] for k, r in results.items()},
+              "rows": rows}
+    files["json"] = str(write_text_atomic(out / "comparison.json",
+                                          json.dumps(json_safe(record), indent=1)))
+    if plots:
+        from .plots import plot_joints_and_inputs, plot_residuals, plot_tip_histories
+
+        q_t = np.zeros(model.nq)
+        q_t[:model.ntau] = spec["target"]
+        static = tip_deformation(model, model.static_equilibrium(q_t))
+        files["tip"] = str(plot_tip_histories(results, out / "tip.png", mark_time=move_time,
+                                              title=f"{model.name}: tip deformation"))
+        files["residual"] = str(plot_residuals(results, static, out / "residual.png", move_time,
+                                               title="Distance from the static equilibrium"))
+        files["joints"] = str(plot_joints_and_inputs(results, out / "joints.png",
+                                                     mark_time=move_time))
+    return files
