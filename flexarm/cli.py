@@ -156,7 +156,7 @@ def cmd_compare(args):
                            f"{args.move_time}.")
     controllers = args.controller or ["lqi_paper"]
     result = compare(args.model, controllers, tf=args.tf, out=args.out, move_time=args.move_time,
-                     overrides=overrides, progress=not args.json)
+                     overrides=overrides, start=args.start, progress=not args.json)
     rows = result["rows"]
     failed = [r for r in rows if r["status"] != "ok"]
     if args.json:
@@ -346,6 +346,9 @@ def build_parser():
     p.add_argument("--move-time", type=float, metavar="S",
                    help="time after which the residual vibration is measured (default: the "
                         "longest reference, or tf/2 when all are steps)")
+    p.add_argument("--start", choices=("undeformed", "equilibrium"), default="undeformed",
+                   help="modes at zero at the start (the paper's study, default) or at the "
+                        "static equilibrium under gravity")
     p.add_argument("--out", default="results/compare",
                    help="output folder (default: results/compare)")
     p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")

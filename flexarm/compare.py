@@ -111,8 +111,8 @@ def _markdown(rows, model, move_time):
 
 
 def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None,
-            move_time=None, limits=None, overrides=None, task=None, integrator="cvodes",
-            rtol=1e-6, atol=1e-8, plots=True, progress=False):
+            move_time=None, limits=None, overrides=None, task=None, start="undeformed",
+            integrator="cvodes", rtol=1e-6, atol=1e-8, plots=True, progress=False):
     """Run one manoeuvre with several controllers and compare them.
 
     Parameters
@@ -138,6 +138,10 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
     task : str or Path, optional
         The controller file whose start, target, tf and dt are the manoeuvre (default: the
         first controller file's, else ``"lqi_paper"``).
+    start : {"undeformed", "equilibrium"}
+        Every run starts at the task's joint values with the modes at zero (the paper's
+        study) or at the static equilibrium under gravity there (the arm at rest before the
+        move).
 
     Returns
     -------
@@ -172,6 +176,11 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
             label = f"{label} ({len(built) + 1})"
         built[label] = ctrl
     tf = tf or spec["tf"]
+    if start not in ("undeformed", "equilibrium"):
+        raise ControllerError(f"start must be 'undeformed' or 'equilibrium', not {start!r}.")
+    q0 = np.zeros(arm.nq)
+    q0[:arm.ntau] = spec["start"]
+    q0 = arm.static_equilibrium(q0) if start == "equilibrium" else arm.check_q(q0, "the start")
     if move_time is None:
         durations = [c.reference.duration for c in built.values()
                      if getattr(c, "reference", None) is not None and c.reference.duration > 0]
@@ -185,7 +194,7 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
 
         bar = tqdm(total=len(built), desc="compare", unit="controller")
     for label, ctrl in built.items():
-        results[label] = simulate(arm, spec["start"], tf, spec["dt"], controller=ctrl,
+        results[label] = simulate(arm, q0, tf, spec["dt"], controller=ctrl,
                                   limits=limits, integrator=integrator, rtol=rtol, atol=atol)
         if bar is not None:
             bar.update(1)
@@ -193,7 +202,7 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
         bar.close()
     rows = comparison_rows(arm, results, move_time)
     summary = {"rows": rows, "results": results, "move_time": move_time, "task": spec["path"],
-               "files": {}}
+               "start": start, "files": {}}
     if out is not None:
         summary["files"] = _write(arm, results, rows, move_time, spec, tf, limits, Path(out),
                                   plots)

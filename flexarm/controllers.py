@@ -96,7 +96,7 @@ class Controller:
 
     def feedback(self, t, y, xc, ref):
         """The law written on the measurement y (built-in controllers implement this)."""
-        raise NotImplementedError(f"{type(self).__name__} must implement law(t, x, xc, ref).")
+        raise ControllerError(f"{type(self).__name__} must implement law(t, x, xc, ref).")
 
     def update(self, t, y, xc, ref):
         """xc_dot written on the measurement y."""
@@ -105,7 +105,7 @@ class Controller:
     @property
     def takes_measurement_noise(self):
         """True when the law is written on its measurement (noise can be added to it)."""
-        return type(self).feedback is not Controller.feedback and self.measurement_names
+        return type(self).feedback is not Controller.feedback and bool(self.measurement_names)
 
     # -- plumbing
     def sampled(self, sample_time):
@@ -538,12 +538,12 @@ class LQGController(Controller):
 
     kind = "lqg"
 
-    def __init__(self, model, lqr_part, L, sensors, C, y_eq, QN, RN, sample_time=None):
+    def __init__(self, model, lqr_part, L, sensors, C, QN, RN, sample_time=None):
         super().__init__(model, lqr_part.reference, sample_time)
         self.lqr_part, self.L, self.sensors = lqr_part, L, sensors
         self.K, self.x_eq, self.u_eq = lqr_part.K, lqr_part.x_eq, lqr_part.u_eq
         sys = lqr_part.design_system
-        self.A, self.B, self.C, self.y_eq = sys.A, sys.B, C, y_eq
+        self.A, self.B, self.C = sys.A, sys.B, C
         self.QN, self.RN = QN, RN
         self.n_states = 2 * model.nq
         self.measurement_names = Outputs(model).labels(sensors)
@@ -649,11 +649,10 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
         if not np.all(np.isfinite(sig)) or np.any(sig <= 0):
             raise ControllerError(f"the {what} noise must be positive, got {sig.tolist()}.")
     sys = linearize(model, lqr_part.x_eq[:model.nq], tau=lqr_part.u_eq, outputs=sensors)
-    C, D = np.asarray(sys.C), np.asarray(sys.D)
+    C = np.asarray(sys.C)
     QN, RN = np.diag(sigma_w**2), np.diag(sigma_y**2)
     L, _, _ = _riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
-    y_eq = np.asarray(sys.operating_point["y"])
-    return LQGController(model, lqr_part, np.asarray(L), sensors, C, y_eq, QN, RN,
+    return LQGController(model, lqr_part, np.asarray(L), sensors, C, QN, RN,
                          sample_time=sample_time)
 
 

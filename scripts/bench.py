@@ -31,11 +31,22 @@ from flexarm.ptp import build_ptp
 from flexarm.simulate import simulate
 
 ROWS = []
+QUIET = []
 
 
-def row(name, value, unit, note=""):
-    ROWS.append((name, value, unit, note))
-    print(f"  {name:<58} {value:>12.4g} {unit:<6} {note}", flush=True)
+def say(text):
+    """A section header (not in the --json output)."""
+    if not QUIET:
+        print(text, flush=True)
+
+
+def row(name, value, unit, note="", key=None):
+    """One benchmark row; ``key`` names it (with its unit) in the --json object."""
+    key = key or "_".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
+    key = key if key.endswith(f"_{unit}") or not unit else f"{key}_{unit}"
+    ROWS.append((key, name, value, unit, note))
+    if not QUIET:
+        print(f"  {name:<58} {value:>12.4g} {unit:<6} {note}", flush=True)
 
 
 def median_time(fn, repeat):
@@ -48,7 +59,7 @@ def median_time(fn, repeat):
 
 
 def bench_model(repeat, compile_jacobian):
-    print("model (spherical_rrp, 9 coordinates)")
+    say("model (spherical_rrp, 9 coordinates)")
     row("build model (load + energies + Lagrange + Functions)",
         median_time(lambda: load_model("spherical_rrp").dynamics, repeat), "s")
     model = load_model("spherical_rrp")
@@ -96,7 +107,7 @@ def bench_model(repeat, compile_jacobian):
 
 
 def bench_ptp(repeat):
-    print("ptp (the paper's 5-s manoeuvre, rtol 1e-6, atol 1e-8; compilation excluded)")
+    say("ptp (the paper's 5-s manoeuvre, rtol 1e-6, atol 1e-8; compilation excluded)")
     cases = [("centred", {}), ("offset", {"payload.offset": [-0.0707, -0.0707, 0.0]})]
     for label, ov in cases:
         model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
@@ -109,17 +120,42 @@ def bench_ptp(repeat):
                 walls.append(res.wall_s)
                 steps = res.stats["nsteps"]
             row(f"PTP {label}, {integ.upper()}", statistics.median(walls), "s",
-                f"{steps} steps, status {res.status}")
+                f"{steps} steps, status {res.status}", key=f"ptp_{label}_{integ}")
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
     res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
     row("PTP centred, CVODES, link3.structural_damping = 0", res.wall_s, "s",
-        f"{res.stats['nsteps']} steps, status {res.status}")
+        f"{res.stats['nsteps']} steps, status {res.status}", key="ptp_centred_undamped_cvodes")
+    bench_controllers(repeat)
+
+
+def bench_controllers(repeat):
+    """The controller layer on the paper's 5-s PTP: continuous laws compiled into the ODE,
+    and a 1-kHz sampled law (a CVODES call per sample)."""
+    import flexarm
+
+    say("controllers (the paper's 5-s PTP, rtol 1e-6, atol 1e-8)")
+    model, lqi, spec = build_ptp("spherical_rrp", "lqi_paper")
+    runs = [("LQI step, continuous law", "ptp_lqi_continuous", lqi, None),
+            ("LQI step, sampled at 1 kHz (zero-order hold)", "ptp_lqi_sampled_1khz",
+             lqi.sampled(1e-3), None)]
+    for name in ("lqi_zvd", "lqr_flexible", "lqg_strain", "pd_gravity"):
+        c = flexarm.controller_from_spec(model, flexarm.load_controller(name))
+        runs.append((f"{name} (file), continuous law", f"ptp_{name}", c, None))
+    for label, key, ctrl, ref in runs:
+        simulate(model, spec["start"], 0.01, 0.002, controller=ctrl)  # compile/warm
+        walls = []
+        for _ in range(repeat):
+            res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
+            walls.append(res.wall_s)
+        extra = f", {res.stats['law_calls']} law calls" if "law_calls" in res.stats else ""
+        row(label, statistics.median(walls), "s",
+            f"{res.stats['nsteps']} steps{extra}, status {res.status}", key=key)
 
 
 def bench_optimize(repeat):
     from flexarm.optimal_ptp import run_optimal_ptp
 
-    print("optimize (paper PTP, full model, N = 100, T = 1.5 s; compilation excluded)")
+    say("optimize (paper PTP, full model, N = 100, T = 1.5 s; compilation excluded)")
     runs = [run_optimal_ptp(T=1.5, N=100) for _ in range(repeat)]
     solve = statistics.median(r.summary["solve_s"] for r in runs)
     s = runs[-1].summary
@@ -156,9 +192,14 @@ def main(argv=None):
                         help="runs of the optimisation row (default 1: it takes about a minute)")
     parser.add_argument("--compile-jacobian", action="store_true",
                         help="also compile the exact AD Jacobian (several minutes)")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object of all rows (names with units) instead")
     args = parser.parse_args(argv)
+    if args.json:
+        QUIET.append(True)
     only = set(args.only.split(","))
-    print(f"flexarm benchmarks on {os.cpu_count()} cores; medians of {args.repeat} runs")
+    if not args.json:
+        print(f"flexarm benchmarks on {os.cpu_count()} cores; medians of {args.repeat} runs")
     if "model" in only:
         bench_model(args.repeat, args.compile_jacobian)
     if "ptp" in only:
@@ -172,6 +213,12 @@ def main(argv=None):
             bench_sweep = None
         if bench_sweep is not None:
             bench_sweep(row, args.repeat)
+    if args.json:
+        import json
+
+        print(json.dumps({"cores": os.cpu_count(), "repeat": args.repeat,
+                          **{key: value for key, _, value, _, _ in ROWS},
+                          "notes": {key: note for key, _, _, _, note in ROWS if note}}))
     return 0
 
 

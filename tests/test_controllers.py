@@ -414,3 +414,36 @@ def test_bad_controller_inputs_are_one_sentence(rigid_arm):
         flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, sensors=["tip_acceleration"])
     with pytest.raises(ControllerError, match="above 1e\\+12"):
         flexarm.lqi(rigid_arm, TARGET, [1e300] * 9, PAPER_R)
+
+
+def test_q0_equilibrium_starts_at_rest_in_the_sagged_shape(spherical):
+    """q0="equilibrium" is the static equilibrium under gravity at the reference's start
+    (Newton on dV/dq_f, independent of the simulator): with the PD holding it (its
+    feedforward the exact static input there) nothing moves for 0.2 s (1e-9)."""
+    ref = flexarm.step(START, start=START)
+    c = flexarm.pd(spherical, START, [800.0, 800.0, 4000.0], [80.0, 80.0, 400.0])
+    res = flexarm.simulate(spherical, "equilibrium", 0.2, 0.01, controller=c, reference=ref)
+    q_eq = spherical.static_equilibrium(np.r_[START, np.zeros(6)])
+    np.testing.assert_allclose(res.q[0], q_eq, atol=1e-15)
+    assert np.max(np.abs(q_eq[3:])) > 1e-6  # really sagged
+    assert np.max(np.abs(res.q - q_eq)) < 1e-9
+    with pytest.raises(SimulationError, match="reference's start"):
+        flexarm.simulate(spherical, "equilibrium", 0.2, 0.01, controller=c)
+
+
+def test_a_noise_free_lqg_with_an_exact_start_is_its_lqr():
+    """Separation principle, on the nonlinear model: the observer starts at the true state and
+    predicts with the plant's own equations, so its innovation stays zero and the LQG's input
+    is the LQR's (1e-8 N m over 0.3 s of a quintic move; the two runs integrate different
+    state sets, so only the integrator's tolerance separates them)."""
+    model = flexarm.load_model("spherical_rrp", {"link3.modes.bending": 1,
+                                                 "link3.modes.torsion": 1})
+    Q = np.r_[np.full(model.nq, 1e3), np.full(model.nq, 1.0)]
+    ref = flexarm.smooth_ptp(START, TARGET, 1.0)
+    sensors = ["theta1", "theta2", "r", "root_strain_u", "root_strain_v"]
+    runs = [flexarm.simulate(model, START, 0.3, 0.01, controller=c, reference=ref, rtol=1e-10,
+                             atol=1e-12)
+            for c in (flexarm.lqr(model, TARGET, Q, [1e-4] * 3),
+                      flexarm.lqg(model, TARGET, Q, [1e-4] * 3, sensors))]
+    np.testing.assert_allclose(runs[1].tau, runs[0].tau, atol=1e-8)
+    np.testing.assert_allclose(runs[1].xc, np.hstack([runs[1].q, runs[1].qd]), atol=1e-9)
