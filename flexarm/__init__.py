@@ -5,7 +5,7 @@ The public API, by stage (user code never needs a submodule):
 - models and equations: :func:`load_model`, :class:`Model`, :class:`Outputs` (named sensors),
   :func:`linearize`;
 - controllers and references: :class:`Controller` and the factories :func:`lqi`, :func:`lqr`,
-  :func:`pd`, :func:`lqg`, :func:`tracking`; :func:`step`, :func:`smooth_ptp`, :func:`shaped`,
+  :func:`pd`, :func:`lqg`, :func:`mpc`, :func:`tracking`; :func:`step`, :func:`smooth_ptp`, :func:`shaped`,
   :func:`trajectory_reference`; controller files :func:`load_controller`,
   :func:`controller_from_spec`;
 - simulation: :func:`simulate`, :class:`SimulationResult`;
@@ -21,6 +21,7 @@ from .errors import (ControllerError, FlexarmError, ModelFileError, Optimization
                      OutputError, OverrideError, SimulationError, StateError, SweepError)
 from .linearize import linearize
 from .model import Model, load_model
+from .mpc import MPCController, mpc
 from .optimize import Limits, Objective, Trajectory, optimize_ptp
 from .outputs import Outputs
 from .ptp import run_ptp
@@ -32,11 +33,12 @@ __version__ = "0.1.0"
 
 __all__ = [
     "CallableController", "Controller", "ControllerError", "FlexarmError", "LQGController",
-    "LQIController", "LQRController", "Limits", "Model", "ModelFileError", "Objective",
+    "LQIController", "LQRController", "Limits", "MPCController", "Model", "ModelFileError",
+    "Objective",
     "OptimizationError", "OutputError", "Outputs", "OverrideError", "PDController",
     "Reference", "SimulationError", "SimulationResult", "StateError", "SweepError",
     "Trajectory", "__version__", "cases_from_csv", "compare", "controller_from_spec",
-    "grid_cases", "linearize", "load_controller", "load_model", "lqg", "lqi", "lqr",
+    "grid_cases", "linearize", "load_controller", "load_model", "lqg", "lqi", "lqr", "mpc",
     "optimize_ptp", "pd", "run_ptp", "shaped", "simulate", "smooth_ptp", "step", "sweep",
     "tracking", "trajectory_reference",
 ]

@@ -135,7 +135,10 @@ def cmd_ptp(args):
     keys = ("status", "message", "wall_s", "final_q", "max_r", "peak_tip", "final_tip", "rms_tip",
             "peak_tau", "saturated_s")
     if args.json:
-        _print_json({k: summary[k] for k in keys if k in summary} | {"out": str(out)})
+        extra = {"out": str(out)}
+        if "controller_stats" in res.stats:
+            extra["controller_stats"] = res.stats["controller_stats"]
+        _print_json({k: summary[k] for k in keys if k in summary} | extra)
     else:
         print(f"{model.name}: {res.status} ({res.message}); simulated in {res.wall_s:.3f} s "
               f"({res.stats['nsteps']} steps); results in {out}")

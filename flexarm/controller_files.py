@@ -7,8 +7,8 @@ the key (:class:`~flexarm.errors.ControllerError`).
 
 .. code-block:: toml
 
-    kind = "lqi"                    # "lqi" | "lqr" | "pd" | "lqg"
-    Q_diag = [...]                  # lqi, lqr, lqg
+    kind = "lqi"                    # "lqi" | "lqr" | "pd" | "lqg" | "mpc"
+    Q_diag = [...]                  # lqi, lqr, lqg, mpc (and horizon, sample_time)
     R_diag = [...]
     start = { q = [0.0, 0.0, 0.2], deg = [0, 1] }   # deg: indices given in degrees
     target = { q = [90.0, 60.0, 0.6], deg = [0, 1] }
@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .controllers import lqg, lqi, lqr, pd
+from .mpc import mpc
 from .errors import ControllerError
 from .references import shaped, smooth_ptp, step
 from .spec import Field, read_toml, validate_table
@@ -42,7 +43,7 @@ __all__ = ["load_controller", "controller_from_spec", "CONTROLLERS_DIR", "CONTRO
 
 CONTROLLERS_DIR = Path(__file__).resolve().parent.parent / "controllers"
 
-KINDS = ("lqi", "lqr", "pd", "lqg")
+KINDS = ("lqi", "lqr", "pd", "lqg", "mpc")
 
 CONTROLLER_SCHEMA = {
     "name": Field("str", False, None, describe="the controller's name (default: the file's)"),
@@ -58,6 +59,9 @@ CONTROLLER_SCHEMA = {
     "gravity_compensation": Field("bool", False, True, describe="static input as "
                                                                 "feedforward (pd)"),
     "sensors": Field("list_str", False, describe="measured outputs (lqg)"),
+    "horizon": Field("int", False, None, describe="samples predicted (mpc)"),
+    "stroke_margin": Field("nonneg", False, 0.01, describe="predicted stroke margin, m (mpc)"),
+    "solver": Field("str", False, "daqp", describe="CasADi QP plugin (mpc)"),
     "start": Field("table", True, describe="start joint values {q, deg}"),
     "target": Field("table", True, describe="target joint values {q, deg}"),
     "tf": Field("positive", False, 5.0, describe="final time, s"),
@@ -89,11 +93,13 @@ NOISE = {
     "measurement": Field("list_nonneg", False, None, describe="sensor noise std per sensor "
                                                               "value"),
 }
-_APPLIES = {"Q_diag": ("lqi", "lqr", "lqg"), "R_diag": ("lqi", "lqr", "lqg"),
+_APPLIES = {"Q_diag": ("lqi", "lqr", "lqg", "mpc"), "R_diag": ("lqi", "lqr", "lqg", "mpc"),
+            "horizon": ("mpc",), "stroke_margin": ("mpc",), "solver": ("mpc",),
             "rigid": ("lqi", "lqr"), "Kp": ("pd",), "Kd": ("pd",),
             "gravity_compensation": ("pd",), "sensors": ("lqg",), "noise": ("lqg",)}
 _REQUIRED = {"lqi": ("Q_diag", "R_diag"), "lqr": ("Q_diag", "R_diag"), "pd": ("Kp", "Kd"),
-             "lqg": ("Q_diag", "R_diag", "sensors")}
+             "lqg": ("Q_diag", "R_diag", "sensors"),
+             "mpc": ("Q_diag", "R_diag", "horizon", "sample_time")}
 
 
 def _resolve(spec):
@@ -143,10 +149,11 @@ def load_controller(spec):
         if key in raw and kind not in kinds:
             raise ControllerError(f"{where}: key '{key}' does not apply to kind '{kind}' (it "
                                   f"is for {', '.join(kinds)}).")
-    for key in _REQUIRED[kind]:
+    required = _REQUIRED[kind]
+    for key in required:
         if clean[key] is None:
             raise ControllerError(f"{where}: missing key '{key}' (kind '{kind}' needs "
-                                  f"{', '.join(_REQUIRED[kind])}).")
+                                  f"{', '.join(required)}).")
     out = {"path": where, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
            "name": clean["name"] or path.stem, "description": clean["description"],
            "kind": kind, "model": clean["model"],
@@ -160,9 +167,14 @@ def load_controller(spec):
                               f"({out['tf']:g} s).")
     if out["sample_time"] is not None and out["sample_time"] > out["tf"]:
         raise ControllerError(f"{where}: key 'sample_time' exceeds 'tf'.")
-    if kind in ("lqi", "lqr", "lqg"):
+    if kind in ("lqi", "lqr", "lqg", "mpc"):
         out["Q"], out["R"] = clean["Q_diag"], clean["R_diag"]
         out["rigid"] = clean["rigid"] if clean["rigid"] is not None else kind == "lqi"
+    if kind == "mpc":
+        if clean["horizon"] is None or clean["horizon"] < 1:
+            raise ControllerError(f"{where}: key 'horizon' must be a positive number of samples.")
+        out["horizon"], out["stroke_margin"] = clean["horizon"], clean["stroke_margin"]
+        out["solver"] = clean["solver"]
     if kind == "pd":
         out["Kp"], out["Kd"] = clean["Kp"], clean["Kd"]
         out["gravity_compensation"] = clean["gravity_compensation"]
@@ -237,6 +249,13 @@ def controller_from_spec(model, spec):
         _sized(where, "Kd", spec["Kd"], nj)
         ctrl = pd(model, target, spec["Kp"], spec["Kd"], spec["gravity_compensation"],
                   sample_time=h)
+    elif kind == "mpc":
+        limits = {"tau": spec["limits"]["tau"]} if spec["limits"] and "tau" in spec["limits"] \
+            else None
+        if limits:
+            _sized(where, "limits.tau", limits["tau"], nj)
+        ctrl = mpc(model, target, spec["horizon"], h, spec["Q"], spec["R"], limits,
+                   spec["stroke_margin"], spec["solver"])
     else:
         noise = spec["noise"] or {}
         design = {}

@@ -30,7 +30,8 @@ from .references import Reference, step, trajectory_reference
 
 __all__ = ["Controller", "LQIController", "LQRController", "PDController", "LQGController",
            "CallableController", "lqi", "lqr", "pd", "lqg", "tracking", "as_controller",
-           "static_input_function"]
+           "static_input_function", "weight_matrix", "riccati", "check_design",
+           "target_equilibrium"]
 
 WEIGHT_MAX = 1e12  # weights beyond this (relative to the smallest) defeat the Riccati solver
 
@@ -177,7 +178,9 @@ def _full_target(model, target, what="the target"):
     return model.check_q(q_t, what)
 
 
-def _weight(name, W, n, definite):
+def weight_matrix(name, W, n, definite):
+    """A design weight as an n x n matrix (given square or as its diagonal), checked: finite,
+    symmetric, at most ``WEIGHT_MAX``, positive (semi)definite; one sentence naming it else."""
     W = np.asarray(W, dtype=float)
     if W.ndim == 0:
         raise ControllerError(f"{name} must be {n}x{n} or {n} diagonal values, got a scalar.")
@@ -202,7 +205,8 @@ def _weight(name, W, n, definite):
     return W
 
 
-def _riccati(fun, what, *args, **kw):
+def riccati(fun, what, *args, **kw):
+    """Call a python-control design function; its failure becomes one ControllerError."""
     try:
         return fun(*args, **kw)
     except (ValueError, np.linalg.LinAlgError, control.ControlArgument, ArithmeticError) as exc:
@@ -210,7 +214,7 @@ def _riccati(fun, what, *args, **kw):
                               "check that the weights are of sensible size.") from None
 
 
-def _check_design(Q, poles, name):
+def check_design(Q, poles, name):
     """Refuse a design that would not move the arm to its target: Q weighting nothing (the
     gain is zero) or a closed-loop pole left on or right of the imaginary axis."""
     if not np.any(Q):
@@ -311,13 +315,13 @@ def lqi(model, target, Q, R, rigid=True, sample_time=None):
     q_t = _full_target(model, target)
     sys = linearize(model, q_t, rigid=rigid)
     nx = sys.nstates
-    Qw = _weight("Q", Q, nx + nj, definite=False)
-    Rw = _weight("R", R, nj, definite=True)
+    Qw = weight_matrix("Q", Q, nx + nj, definite=False)
+    Rw = weight_matrix("R", R, nj, definite=True)
     C = np.zeros((nj, nx))
     C[:, :nj] = np.eye(nj)  # the integrated errors are those of the joint coordinates
-    K, _, poles = _riccati(control.lqr, "LQI", sys, Qw, Rw, integral_action=C)
+    K, _, poles = riccati(control.lqr, "LQI", sys, Qw, Rw, integral_action=C)
     K = np.asarray(K)
-    _check_design(Qw, poles, "LQI")
+    check_design(Qw, poles, "LQI")
     if rigid:
         index = np.concatenate([np.arange(nj), model.nq + np.arange(nj)])
     else:
@@ -376,7 +380,8 @@ class LQRController(Controller):
                 "poles_imag": self.poles.imag.tolist()}
 
 
-def _equilibrium(model, target):
+def target_equilibrium(model, target):
+    """(q_eq, u_eq): the static equilibrium under gravity at ``target`` and its static input."""
     q_t = _full_target(model, target)
     q_eq = model.static_equilibrium(q_t)
     return q_eq, static_input(model, q_eq)
@@ -402,13 +407,13 @@ def lqr(model, target, Q, R, rigid=False, sample_time=None):
     -------
     LQRController
     """
-    q_eq, u_eq = _equilibrium(model, target)
+    q_eq, u_eq = target_equilibrium(model, target)
     sys = linearize(model, q_eq, tau=u_eq, rigid=rigid)
-    Qw = _weight("Q", Q, sys.nstates, definite=False)
-    Rw = _weight("R", R, model.ntau, definite=True)
-    K, _, poles = _riccati(control.lqr, "LQR", sys, Qw, Rw)
+    Qw = weight_matrix("Q", Q, sys.nstates, definite=False)
+    Rw = weight_matrix("R", R, model.ntau, definite=True)
+    K, _, poles = riccati(control.lqr, "LQR", sys, Qw, Rw)
     K = np.asarray(K)
-    _check_design(Qw, poles, "LQR")
+    check_design(Qw, poles, "LQR")
     x_eq = np.concatenate([q_eq, np.zeros(model.nq)])
     return LQRController(model, K, np.asarray(poles), x_eq, u_eq, Qw, Rw, sys, rigid,
                          sample_time=sample_time)
@@ -651,7 +656,7 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
     sys = linearize(model, lqr_part.x_eq[:model.nq], tau=lqr_part.u_eq, outputs=sensors)
     C = np.asarray(sys.C)
     QN, RN = np.diag(sigma_w**2), np.diag(sigma_y**2)
-    L, _, _ = _riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
+    L, _, _ = riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
     return LQGController(model, lqr_part, np.asarray(L), sensors, C, QN, RN,
                          sample_time=sample_time)
 

@@ -544,7 +544,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
     sample_set = set(np.round(samples, 12).tolist())
     out_set = set(np.round(times, 12).tolist())
     cache, stats = {}, _new_stats()
-    stats["law_calls"] = 0
+    law_s = []  # wall time of every evaluation of the law (an MPC's QP solve)
     out_t, out_x, out_cmd, out_app = [], [], [], []
     stroke = model.chain.prismatic
     status, message = "ok", f"reached tf = {tf:g} s"
@@ -555,8 +555,9 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
     for i, t_ev in enumerate(events):
         if t_ev in sample_set:
             y_noise = rng.normal(0.0, sigma) if sigma is not None else None
+            tic = time.perf_counter()
             u_cmd, xc_next = law(t_ev, x_state, xc, y_noise)
-            stats["law_calls"] += 1
+            law_s.append(time.perf_counter() - tic)
             target = u_cmd if tau_max is None else np.clip(u_cmd, -tau_max, tau_max)
             if tau_max is not None:
                 sat_count += np.abs(u_cmd) > tau_max
@@ -596,6 +597,12 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
             break
         x_state = nxt
     stats["sample_time"] = h
+    stats["law_calls"] = len(law_s)
+    stats["controller_stats"] = {
+        "sample_time": h, "law_calls": len(law_s),
+        "max_solve_s": float(np.max(law_s)) if law_s else 0.0,
+        "median_solve_s": float(np.median(law_s)) if law_s else 0.0,
+        "real_time": bool(law_s) and float(np.max(law_s)) < h}
     stats["saturated_s_exact"] = (sat_count * h).tolist()
     return (np.array(out_t), np.array(out_x), np.array(out_cmd), np.array(out_app), status,
             message, stats)

@@ -14,7 +14,9 @@ every run starting at rest in the static equilibrium, on drives limited to 40 N 
 4. an LQR on the full flexible state, same reference (``lqr_flexible.toml``);
 5. an LQG from the joint encoders and two root strain gauges (``lqg_strain.toml``);
 6. the joint PD with gravity compensation, same reference (``pd_gravity.toml``);
-7. the feedforward optimised on the flexible model (T = 1.5 s, N intervals, the same input
+7. a linear MPC at 100 Hz with the input bounds as constraints, same reference
+   (``mpc_paper.toml``);
+8. the feedforward optimised on the flexible model (T = 1.5 s, N intervals, the same input
    bounds), tracked by the paper's LQI.
 
 Writes comparison.md/.csv/.json and the figures into --out (``report.md`` adds the verdict:
@@ -30,7 +32,8 @@ import numpy as np
 import flexarm
 from flexarm.io import ensure_dir, write_text_atomic
 
-FILES = ["lqi_saturated", "lqi_smooth", "lqi_zvd", "lqr_flexible", "lqg_strain", "pd_gravity"]
+FILES = ["lqi_saturated", "lqi_smooth", "lqi_zvd", "lqr_flexible", "lqg_strain", "pd_gravity",
+         "mpc_paper"]
 TAU_MAX = (40.0, 40.0, 150.0)
 
 
