@@ -232,8 +232,32 @@ def _joint_reference(ref, nj):
     return ref["q"][:nj], ref["qd"][:nj]
 
 
+# ---------------------------------------------------------------- state feedback
+class _StateFeedback(Controller):
+    """What LQI and LQR share: they measure the states ``index`` of [q; qd] and compare them
+    with the reference's, the modes' reference being their values ``modal_q`` at the design
+    point (unless the reference gives the full state)."""
+
+    def _setup(self, model, index, modal_q):
+        self.index, self.modal_q = np.asarray(index), np.asarray(modal_q, dtype=float)
+        names = list(model.coordinates) + [f"{c}_dot" for c in model.coordinates]
+        self.measurement_names = [names[i] for i in self.index]
+
+    def measurement(self, x):
+        return x[list(self.index)]
+
+    def _reference_state(self, ref):
+        n, nj = self.nq, self.ntau
+        if ref.get("x") is not None:
+            full = ref["x"]
+        else:
+            q_r, qd_r = _joint_reference(ref, nj)
+            full = ca.vertcat(q_r, ca.DM(self.modal_q), qd_r, ca.DM.zeros(n - nj))
+        return full[list(self.index)]
+
+
 # ---------------------------------------------------------------- LQI (the paper's)
-class LQIController(Controller):
+class LQIController(_StateFeedback):
     """LQI: u = tau_ff - K [x_s - x_ref; z], z' = q_j - q_ref (eq. 32 of the paper with the
     rigid sub-model: x_s the joints and their rates).
 
@@ -257,22 +281,15 @@ class LQIController(Controller):
                  design_system, reference=None, sample_time=None):
         super().__init__(model, reference or step(target_q[:model.ntau]), sample_time)
         self.K, self.poles, self.target_q = K, poles, target_q
-        self.state_index, self.rigid, self.Q, self.R = state_index, rigid, Q, R
+        self.rigid, self.Q, self.R = rigid, Q, R
         self.state_names, self.design_system = state_names, design_system
         self.n_states = model.ntau
-        self.measurement_names = [n for n in state_names if not n.startswith("int_")]
+        self._setup(model, state_index, target_q[model.ntau:])
 
-    def measurement(self, x):
-        return x[list(self.state_index)]
-
-    def _reference_state(self, ref):
-        n, nj = self.nq, self.ntau
-        if ref.get("x") is not None:
-            full = ref["x"]
-        else:
-            q_r, qd_r = _joint_reference(ref, nj)
-            full = ca.vertcat(q_r, ca.DM(self.target_q[nj:]), qd_r, ca.DM.zeros(n - nj))
-        return full[list(self.state_index)]
+    @property
+    def state_index(self):
+        """Indices into [q; qd] of the fed-back states."""
+        return self.index
 
     def feedback(self, t, y, xc, ref):
         ff = ref["tau"] if ref.get("tau") is not None else 0
@@ -332,7 +349,7 @@ def lqi(model, target, Q, R, rigid=True, sample_time=None):
 
 
 # ---------------------------------------------------------------- LQR (full flexible state)
-class LQRController(Controller):
+class LQRController(_StateFeedback):
     """State feedback u = u_eq - K (x - x_ref) on the full flexible state, about the static
     equilibrium x_eq at the target (its static input u_eq holds it there).
 
@@ -351,23 +368,10 @@ class LQRController(Controller):
         super().__init__(model, reference or step(x_eq[:model.ntau]), sample_time)
         self.K, self.poles, self.x_eq, self.u_eq = K, poles, x_eq, u_eq
         self.Q, self.R, self.design_system, self.rigid = Q, R, design_system, rigid
-        n = model.nq
-        self.index = (np.concatenate([np.arange(self.ntau), n + np.arange(self.ntau)])
-                      if rigid else np.arange(2 * n))
-        names = list(model.coordinates) + [f"{c}_dot" for c in model.coordinates]
-        self.measurement_names = [names[i] for i in self.index]
-
-    def measurement(self, x):
-        return x[list(self.index)]
-
-    def _reference_state(self, ref):
-        n, nj = self.nq, self.ntau
-        if ref.get("x") is not None:
-            full = ref["x"]
-        else:
-            q_r, qd_r = _joint_reference(ref, nj)
-            full = ca.vertcat(q_r, ca.DM(self.x_eq[nj:n]), qd_r, ca.DM.zeros(n - nj))
-        return full[list(self.index)]
+        n, nj = model.nq, model.ntau
+        index = (np.concatenate([np.arange(nj), n + np.arange(nj)]) if rigid
+                 else np.arange(2 * n))
+        self._setup(model, index, x_eq[nj:n])
 
     def feedback(self, t, y, xc, ref):
         ff = ref["tau"] if ref.get("tau") is not None else ca.DM(self.u_eq)

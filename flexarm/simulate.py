@@ -491,10 +491,7 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
             out_t.extend(grid_abs[:bad])
             out_x.append(last)
             out_t.append(t_cross)
-            status = "stroke_limit"
-            j, L = _which(last, stroke)
-            message = (f"the protruding length {model.coordinates[j]} left the stroke (0, {L:g}) m "
-                       f"at t = {t_cross:.6f} s")
+            status, message = "stroke_limit", _stroke_message(model, last, stroke, t_cross)
             break
         out_x.extend(chunk[:record])
         out_t.extend(grid_abs[:record])
@@ -590,10 +587,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
             out_x.append(np.concatenate([last, xc]))
             out_cmd.append(u_cmd)
             out_app.append(u_app)
-            status = "stroke_limit"
-            j, L = _which(last, stroke)
-            message = (f"the protruding length {model.coordinates[j]} left the stroke (0, {L:g}) m "
-                       f"at t = {t_cross:.6f} s")
+            status, message = "stroke_limit", _stroke_message(model, last, stroke, t_cross)
             break
         x_state = nxt
     stats["sample_time"] = h
@@ -731,11 +725,11 @@ def _outside(state, stroke):
     return any(not (0.0 < state[j] < L) for j, L in stroke)
 
 
-def _which(state, stroke):
-    for j, L in stroke:
-        if not (0.0 < state[j] < L):
-            return j, L
-    return stroke[0]
+def _stroke_message(model, state, stroke, t_cross):
+    """The sentence of a run that left the stroke: which length, its stroke, when."""
+    j, L = next(((j, L) for j, L in stroke if not 0.0 < state[j] < L), stroke[0])
+    return (f"the protruding length {model.coordinates[j]} left the stroke (0, {L:g}) m at "
+            f"t = {t_cross:.6f} s")
 
 
 def _first_outside(chunk, stroke):
