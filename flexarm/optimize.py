@@ -323,11 +323,17 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         bar = tqdm(desc="IPOPT iterations", unit=" it", leave=False)
         opti.callback(lambda i: bar.update(1))
     t0 = time.perf_counter()
-    try:
-        sol = opti.solve()
-        ok, getter = True, sol.value
-    except RuntimeError:
-        ok, getter = False, opti.debug.value
+    from .interrupts import raise_if_interrupted, recording  # issue 12: Ctrl-C is no failure
+
+    raise_if_interrupted()  # a Ctrl-C that CasADi swallowed during the NLP build
+    with recording() as sigint:
+        try:
+            sol = opti.solve()
+            ok, getter = True, sol.value
+        except RuntimeError:
+            ok, getter = False, opti.debug.value
+    if sigint.interrupted:  # IPOPT stopped by Ctrl-C: an interrupt, not "did not converge"
+        raise KeyboardInterrupt
     solve_s = time.perf_counter() - t0
     if bar is not None:
         bar.close()

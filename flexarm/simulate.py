@@ -23,6 +23,7 @@ from .io import atomic_path, versions
 __all__ = ["simulate", "SimulationResult", "tip_deformation"]
 
 CHUNK_S = 0.5  # the stroke is checked between chunks of this length
+MAX_OUTPUT_VALUES = 2e8  # samples x values per sample: ~1.6 GB per copy, a few copies made
 
 
 def _tip_index(model):
@@ -220,6 +221,12 @@ def simulate(model, controller, q0, tf, dt, integrator="cvodes", rtol=1e-6, atol
             raise SimulationError(f"{name} must be a positive finite number, got {v}.")
     if dt > tf:
         raise SimulationError(f"dt ({dt} s) must not exceed tf ({tf} s).")
+    samples, width = tf / dt + 1, 3 * model.nq + 2 * model.ntau + 4  # issue 12: bounded output
+    if samples * width > MAX_OUTPUT_VALUES:
+        raise SimulationError(
+            f"tf / dt = {tf:g} / {dt:g} s gives {samples:.3g} output samples of {width} values, "
+            f"about {samples * width * 8 * 3 / 2**30:.3g} GiB; at most {MAX_OUTPUT_VALUES:.0e} "
+            "values are accepted: shorten tf or lengthen dt.")
     n, nj = model.nq, model.ntau
     q0 = np.asarray(q0, dtype=float).ravel()
     if q0.size == nj:
@@ -260,6 +267,9 @@ def simulate(model, controller, q0, tf, dt, integrator="cvodes", rtol=1e-6, atol
                 args["z0"] = alg_guess
             res = F(**args)
         except RuntimeError as exc:
+            from .interrupts import raise_if_interrupted  # issue 12: Ctrl-C is no failure
+
+            raise_if_interrupted()
             status = "integrator_failure"
             message = f"the {integrator.upper()} integration failed after t = {times[k]:.6g} s: " \
                       f"{_solver_message(exc)}"
@@ -354,7 +364,13 @@ def _locate_crossing(dae, integrator, opts, start, t0, dt, stroke, alg_guess):
         args = {"x0": start}
         if alg_guess is not None:
             args["z0"] = alg_guess
-        x = np.array(F(**args)["xf"]).ravel()
+        try:
+            x = np.array(F(**args)["xf"]).ravel()
+        except RuntimeError:  # issue 12: Ctrl-C swallowed by CVODES is an interrupt
+            from .interrupts import raise_if_interrupted
+
+            raise_if_interrupted()
+            raise
         if _outside(x, stroke):
             hi = mid
         else:
