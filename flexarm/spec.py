@@ -34,9 +34,16 @@ class Field:
     default: object = None
     choices: tuple = ()
     describe: str = ""
+    range: tuple = None  # (low, high, unit): the values the numerics represent (issue 12)
 
 
 _N, _P, _NN = "number", "positive", "nonneg"
+# accepted ranges (issue 12): beyond them the double-precision model loses modes (E = 1e300
+# puts the torsion mode past any step the integrator can take), the symbolic model's size and
+# build time (modes^2, quadrature points) or the geometry are beyond any arm of this toolkit
+_MODULUS = (1e3, 1e13, "Pa")
+_MASS = (0.0, 1e6, "kg")
+_MODES = (0, 12, "modes")
 
 JOINTS = {
     "names": Field("list_str"),
@@ -52,7 +59,7 @@ JOINTS = {
 
 RIGID_LINK = {
     "type": Field("str", choices=("rigid", "flexible")),
-    "mass": Field(_NN),
+    "mass": Field(_NN, range=_MASS),
     "com": Field("vector3", False, (0.0, 0.0, 0.0)),
     "inertia": Field("nonneg3", False, (0.0, 0.0, 0.0)),
     "axis": Field("str", False, "x", choices=("x", "z")),
@@ -60,9 +67,9 @@ RIGID_LINK = {
 }
 
 MODES = {
-    "bending": Field("modes", False, 0),
-    "torsion": Field("int", False, 0),
-    "axial": Field("int", False, 0),
+    "bending": Field("modes", False, 0, range=_MODES),
+    "torsion": Field("int", False, 0, range=_MODES),
+    "axial": Field("int", False, 0, range=_MODES),
 }
 
 NAMES = {
@@ -75,18 +82,18 @@ NAMES = {
 FLEXIBLE_LINK = {
     "type": Field("str", choices=("rigid", "flexible")),
     "axis": Field("str", choices=("x", "z")),
-    "length": Field(_P),
-    "diameter": Field(_P),
-    "E": Field(_P),
-    "G": Field(_P),
-    "density": Field(_P),
+    "length": Field(_P, range=(1e-3, 1e3, "m")),
+    "diameter": Field(_P, range=(1e-5, 10.0, "m")),
+    "E": Field(_P, range=_MODULUS),
+    "G": Field(_P, range=_MODULUS),
+    "density": Field(_P, range=(1.0, 1e5, "kg/m^3")),
     "structural_damping": Field(_NN, False, 0.0),
     "theory": Field("str", False, "euler-bernoulli", choices=("euler-bernoulli", "timoshenko")),
     "shear_factor": Field(_P, False, 0.9),
     "rotation": Field("str", False, "small", choices=("small", "finite")),
     "inside": Field("str", False, "rigid", choices=("rigid", "flexible")),
     "shortening": Field("bool", False, True),
-    "quadrature": Field("int", False, 8),
+    "quadrature": Field("int", False, 8, range=(2, 200, "points")),
     "modes": Field("table", False, {}),
     "names": Field("table", False, {}),
 }
@@ -94,15 +101,15 @@ FLEXIBLE_LINK = {
 BODY = {
     "attach": Field("str"),
     "at": Field("str", False, "tip", choices=("tip", "inner")),
-    "mass": Field(_NN),
-    "offset": Field("vector3", False, (0.0, 0.0, 0.0)),
+    "mass": Field(_NN, range=_MASS),
+    "offset": Field("vector3", False, (0.0, 0.0, 0.0), range=(-100.0, 100.0, "m")),
     "inertia": Field("nonneg3", False),
 }
 
 TOP = {
     "name": Field("str"),
     "description": Field("str", False, ""),
-    "gravity": Field(_NN),
+    "gravity": Field(_NN, range=(0.0, 1e3, "m/s^2")),
     "joints": Field("table"),
 }
 
@@ -171,6 +178,12 @@ def _check(where, key, field, value):
         raise ModelFileError(f"{where}: key '{key}' must be {what}, got {value!r}.")
 
     k = field.kind
+    if field.range is not None:  # issue 12: values the numerics represent
+        lo, hi, unit = field.range
+        items = value if isinstance(value, list) else [value]
+        if all(_is_number(v) and math.isfinite(v) for v in items) and \
+                any(not lo <= v <= hi for v in items):
+            bad(f"within [{lo:g}, {hi:g}] {unit}")
     if k in (_N, _P, _NN):
         if not _is_number(value) or not math.isfinite(value):
             bad("a finite number")
