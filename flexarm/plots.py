@@ -9,7 +9,7 @@ import numpy as np  # noqa: E402
 from .chain import centerline_function  # noqa: E402
 from .io import atomic_path  # noqa: E402
 
-__all__ = ["plot_arm_shapes"]
+__all__ = ["plot_arm_shapes", "plot_sweep", "metric_scale", "SWEEP_METRIC_DEFAULT"]
 
 
 def _polylines(model, q):
@@ -180,72 +180,188 @@ def _save(fig, path):
     plt.close(fig)
 
 
-def plot_sweep(rows, cases, out, cases_dir, overlay=4):
-    """Plots of a sweep: the summary quantities against a 1-D sweep's value, heat maps of the
-    final torsion and transverse deflection over a 2-D grid, and tip histories of some cases."""
+SWEEP_METRIC_DEFAULT = "peak_tip_phi_rad"
+_PANELS_MAX = 24  # small multiples per figure: beyond, the first ones are drawn and it says so
+
+
+def metric_scale(name):
+    """(scale, unit) to show a summary column: metres in mm, radians in mrad, as named by
+    the column's unit suffix (``peak_tip_u_m``, ``settling_phi_s``, ``peak_input_r_N``)."""
+    for suffix, scale, unit in (("_N_m", 1.0, "N m"), ("_rad", 1e3, "mrad"), ("_m", 1e3, "mm"),
+                                ("_s", 1.0, "s"), ("_N", 1.0, "N")):
+        if name.endswith(suffix):
+            return scale, unit
+    return 1.0, ""
+
+
+def _number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def _colour_map(values):
+    """Sequential for one-signed data (the magnitude is what varies), diverging and centred
+    on zero for data of both signs; returns (cmap, vmin, vmax)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "viridis", None, None
+    lo, hi = float(v.min()), float(v.max())
+    if lo >= 0:
+        return "viridis", lo, hi if hi > lo else lo + 1e-300
+    if hi <= 0:
+        return "viridis_r", lo, hi if hi > lo else lo + 1e-300
+    m = max(-lo, hi)
+    return "coolwarm", -m, m
+
+
+def _edges(values):
+    """Cell edges around sorted, possibly non-uniform values (midpoints between neighbours)."""
+    v = np.asarray(values, float)
+    if v.size == 1:
+        half = max(abs(v[0]) * 0.05, 0.5e-3)
+        return np.array([v[0] - half, v[0] + half])
+    mid = 0.5 * (v[1:] + v[:-1])
+    return np.concatenate([[v[0] - (mid[0] - v[0])], mid, [v[-1] + (v[-1] - mid[-1])]])
+
+
+def plot_sweep(rows, cases, out, cases_dir, overlay=4, metric=SWEEP_METRIC_DEFAULT):
+    """Figures of a sweep, for any number of varying keys.
+
+    ``sweep_1d.png`` (one varying key): peak, residual and final tip u, v (mm) and phi (mrad)
+    against it. ``sweep_metric.png``: ``metric`` against each varying key (small multiples).
+    ``sweep_heatmaps.png`` (two or more varying keys): ``metric`` over the first two keys at
+    their true, possibly non-uniform values, one panel per combination of the others, with a
+    sequential colour map for one-signed data. ``sweep_overlay.png``: tip histories of a few
+    cases (a case file that cannot be read is left out).
+
+    Parameters
+    ----------
+    rows : list of dict
+        The sweep's rows (as :func:`flexarm.sweep` returns), in case order.
+    cases : list of dict
+        The cases' overrides.
+    out, cases_dir : str or Path
+    overlay : int
+        At most this many cases in the overlay.
+    metric : str
+        A summary column (default ``peak_tip_phi_rad``).
+
+    Returns
+    -------
+    list of Path
+    """
     from pathlib import Path
 
+    from .io import case_columns, flatten_case
     from .simulate import SimulationResult
-    from .sweep import _columns, _flat
 
     out = Path(out)
-    cols = _columns(cases)
-    flats = [_flat(c) for c in cases]
-    varying = [c for c in cols if len({json_key(f.get(c)) for f in flats}) > 1
-               and all(isinstance(f.get(c), (int, float)) for f in flats)]
+    cols = case_columns(cases)
+    flats = [flatten_case(c) for c in cases]
     ok = [i for i, r in enumerate(rows) if r.get("status") == "ok"]
+    varying = [c for c in cols if len({json_key(flats[i].get(c)) for i in ok}) > 1
+               and all(_number(flats[i].get(c)) for i in ok)]
     paths = []
+    mscale, munit = metric_scale(metric)
+    mlabel = f"{metric} [{munit}]" if munit else metric
+
+    def value(i, name):
+        v = rows[i].get(name)
+        return float(v) if _number(v) else np.nan
+
     if len(varying) == 1 and ok:
         key = varying[0]
-        x = np.array([flats[i][key] for i in ok])
+        x = np.array([flats[i][key] for i in ok], float)
         order = np.argsort(x)
-        fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-        for ax, kind in zip(axes, ("peak", "rms", "final")):
-            for f, (label, unit, scale) in _TIP_LABELS.items():
-                y = np.array([rows[i][f"{kind}_tip_{f}"] for i in ok]) * scale
-                ax.plot(x[order], y[order], "o-", label=f"{f} [{unit}]")
-            ax.set_ylabel(f"{kind} tip")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-        axes[-1].set_xlabel(key)
+        fig, axes = plt.subplots(3, 3, figsize=(11, 8), sharex=True, squeeze=False)
+        for r, kind in enumerate(("peak", "residual", "final")):
+            for c, (f, unit) in enumerate((("u", "m"), ("v", "m"), ("phi", "rad"))):
+                name = f"{kind}_tip_{f}_{unit}"
+                scale, shown = metric_scale(name)
+                y = np.array([value(i, name) for i in ok]) * scale
+                ax = axes[r, c]
+                ax.plot(x[order], y[order], "o-", color=f"C{c}")
+                ax.set_title(f"{kind} tip {f} [{shown}]", fontsize=9)
+                ax.grid(alpha=0.3)
+        for ax in axes[-1]:
+            ax.set_xlabel(key)
         fig.suptitle(f"sweep over {key}")
         fig.tight_layout()
         _save(fig, out / "sweep_1d.png")
         paths.append(out / "sweep_1d.png")
-    if len(varying) == 2 and ok:
-        kx, ky = varying
+    if varying and ok:
+        n = len(varying)
+        ncol = min(n, 3)
+        nrow = int(np.ceil(n / ncol))
+        fig, axes = plt.subplots(nrow, ncol, figsize=(4 * ncol, 3.2 * nrow), squeeze=False)
+        y = np.array([value(i, metric) for i in ok]) * mscale
+        for k, key in enumerate(varying):
+            ax = axes.ravel()[k]
+            x = np.array([flats[i][key] for i in ok], float)
+            ax.plot(x, y, "o", ms=4, alpha=0.8)
+            ax.set_xlabel(key)
+            ax.set_ylabel(mlabel, fontsize=8)
+            ax.grid(alpha=0.3)
+        for ax in axes.ravel()[n:]:
+            ax.set_visible(False)
+        fig.suptitle(f"{metric} against each varying key ({len(ok)} ok cases)", fontsize=10)
+        fig.tight_layout()
+        _save(fig, out / "sweep_metric.png")
+        paths.append(out / "sweep_metric.png")
+    if len(varying) >= 2 and ok:
+        kx, ky, rest = varying[0], varying[1], varying[2:]
+        combos = sorted({tuple(flats[i][k] for k in rest) for i in ok})
+        shown = combos[:_PANELS_MAX]
         xs = sorted({flats[i][kx] for i in ok})
         ys = sorted({flats[i][ky] for i in ok})
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-        for ax, (field, label, scale) in zip(axes, (("final_tip_phi", "final torsion phi [mrad]", 1e3),
-                                                    ("final_tip_v", "final in-plane v [mm]", 1e3))):
+        allv = [value(i, metric) * mscale for i in ok]
+        cmap, vmin, vmax = _colour_map(allv)
+        ncol = min(len(shown), 4)
+        nrow = int(np.ceil(len(shown) / ncol))
+        fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol + 1, 3.6 * nrow),
+                                 squeeze=False)
+        mesh = None
+        for p, combo in enumerate(shown):
+            ax = axes.ravel()[p]
             Z = np.full((len(ys), len(xs)), np.nan)
             for i in ok:
-                Z[ys.index(flats[i][ky]), xs.index(flats[i][kx])] = rows[i][field] * scale
-            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="coolwarm",
-                           extent=[min(xs), max(xs), min(ys), max(ys)] if len(xs) > 1 and len(ys) > 1 else None)
-            fig.colorbar(im, ax=ax, label=label)
+                if tuple(flats[i][k] for k in rest) == combo:
+                    Z[ys.index(flats[i][ky]), xs.index(flats[i][kx])] = value(i, metric) * mscale
+            mesh = ax.pcolormesh(_edges(xs), _edges(ys), np.ma.masked_invalid(Z), cmap=cmap,
+                                 vmin=vmin, vmax=vmax, shading="flat")
+            ax.plot(*np.meshgrid(xs, ys), "k.", ms=2)  # the computed points
             ax.set_xlabel(kx)
             ax.set_ylabel(ky)
-            ax.set_title(label, fontsize=9)
-        fig.tight_layout()
+            if rest:
+                ax.set_title(", ".join(f"{k}={_short(v)}" for k, v in zip(rest, combo)),
+                             fontsize=8)
+        for ax in axes.ravel()[len(shown):]:
+            ax.set_visible(False)
+        fig.colorbar(mesh, ax=axes.ravel().tolist(), label=mlabel)
+        more = f" (first {len(shown)} of {len(combos)} panels)" if len(combos) > len(shown) else ""
+        fig.suptitle(f"{metric} over {kx} and {ky}{more}", fontsize=10)
         _save(fig, out / "sweep_heatmaps.png")
         paths.append(out / "sweep_heatmaps.png")
     if ok:
-        finals = np.array([rows[i]["final_tip_phi"] for i in ok])
+        finals = np.array([value(i, "final_tip_phi_rad") for i in ok])
+        finals = np.where(np.isfinite(finals), finals, 0.0)
         pick = sorted({ok[int(np.argmin(finals))], ok[int(np.argmax(finals))], ok[0], ok[-1]})[:overlay]
         results = {}
         for i in pick:
             path = Path(cases_dir) / f"{rows[i]['case_id']}.npz"
-            if path.exists():
-                label = ", ".join(f"{k}={_short(v)}" for k, v in cases[i].items())
-                results[label] = SimulationResult.load(path)
+            try:
+                res = SimulationResult.load(path)
+                if res.t.size == 0 or any(np.asarray(res.tip[f]).shape != res.t.shape
+                                          for f in _TIP_LABELS):
+                    continue
+            except Exception:  # a damaged or vanished case file: not drawn
+                continue
+            label = ", ".join(f"{k}={_short(v)}" for k, v in cases[i].items())
+            results[label] = res
         if results:
             plot_tip_histories(results, out / "sweep_overlay.png", title="Tip histories of selected cases")
             paths.append(out / "sweep_overlay.png")
     return paths
-
-
 def json_key(v):
     import json
 

@@ -1,10 +1,17 @@
 """Batch comparison of PTP runs that differ in a few parameters (payload offset, mass, ...).
 
 Each case is a dict of model overrides (dotted keys, as for ``load_model``). Every finished
-case is written at once, atomically, to ``out/cases/<id>.npz`` (the simulate result format;
-``<id>.json`` holds its summary row), ``<id>`` a stable hash of its overrides, so a re-run skips
-what is on disk and an interrupted sweep loses nothing. ``out/summary.csv`` is rewritten
-atomically at the end. Cases run on a local process pool by default, or on a Dask cluster.
+case is written at once, atomically, to ``out/cases/<id>.npz`` (the simulate result format)
+and then ``<id>.json`` (its summary row), ``<id>`` a stable hash of its overrides, so a re-run
+skips what is on disk and an interrupted sweep loses nothing.
+
+What produced a case is its *recipe*: the model file's bytes (SHA-256), the controller file's
+bytes, tf, dt, the integrator and its tolerances, and the flexarm version. Each case file
+records its recipe id, the SHA-256 of its NPZ and a checksum of its own row; on resume a case
+is reused only when all of them hold (``reuse_any=True`` reuses a case of another recipe and
+marks its row ``reused``). Anything else (missing, truncated, edited or swapped files) is
+recomputed. ``out/summary.csv`` and ``out/sweep.json`` are rewritten atomically at the end,
+from what is on disk. One sweep runs in a folder at a time (a lock file).
 """
 
 import csv
@@ -15,6 +22,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -22,20 +30,34 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FlexarmError, SweepError
-from .io import atomic_path, ensure_dir, write_text_atomic
+from .io import (RunLock, atomic_path, case_columns, dumps_json, ensure_dir, flatten_case,
+                 json_safe, remove_stale_temporaries, sha256_file, write_text_atomic)
 from .spec import parse_value
 
-__all__ = ["sweep", "grid_cases", "parse_grid", "cases_from_csv", "case_id", "SweepError",
-           "SUMMARY_METRICS"]
+__all__ = ["sweep", "grid_cases", "parse_grid", "cases_from_csv", "case_id", "recipe",
+           "settling_time", "case_metrics", "load_case", "SweepError", "SUMMARY_METRICS",
+           "MAX_CASES"]
 
-SUMMARY_METRICS = ["status", "peak_tip_u", "peak_tip_v", "peak_tip_phi", "rms_tip_u",
-                   "rms_tip_v", "rms_tip_phi", "final_tip_u", "final_tip_v", "final_tip_phi",
-                   "settling_phi_s", "wall_s", "message"]
+FORMAT = 2  # of the case files; a case file of another format is recomputed
+MAX_CASES = 100000  # default limit of a sweep's size (``max_cases`` raises it)
+MAX_SAMPLES = 5e6  # output samples per case (tf / dt); one case's arrays stay below ~1.5 GB
+_WITH_NPZ = ("ok", "stroke_limit", "integrator_failure")
+_STATUSES = _WITH_NPZ + ("bad_parameters", "error")
+_TIP_UNITS = {"u": "m", "v": "m", "phi": "rad"}
+
+#: The summary columns of every case (the peak input per joint follows, named by joint).
+SUMMARY_METRICS = (
+    ["status"]
+    + [f"{kind}_tip_{f}_{u}" for kind in ("peak", "rms", "final") for f, u in _TIP_UNITS.items()]
+    + [f"residual_tip_{f}_{u}" for f, u in _TIP_UNITS.items()]
+    + [f"settling_{f}_s" for f in _TIP_UNITS]
+    + ["move_end_s", "wall_s", "message"])
 
 
 # ---------------------------------------------------------------- cases
 def case_id(overrides):
-    """Stable 16-hex id of a case: the hash of its overrides in canonical JSON."""
+    """Stable 16-hex id of a case: the hash of its overrides in canonical JSON (the file
+    name of the case; what produced it is its :func:`recipe`)."""
     text = json.dumps(_plain(overrides), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -52,12 +74,59 @@ def _plain(value):
     return value
 
 
-def parse_grid(spec):
+def _digest(obj):
+    return hashlib.sha256(dumps_json(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def recipe(model, controller, tf=None, dt=None, integrator="cvodes", rtol=1e-6, atol=1e-8):
+    """What produces a sweep's cases besides their overrides, and its id.
+
+    Parameters
+    ----------
+    model, controller : str or Path
+        Model and controller specs (TOML paths or bundled names).
+    tf, dt : float, optional
+        Final time and output step (default: the controller file's).
+    integrator : str
+    rtol, atol : float
+
+    Returns
+    -------
+    dict
+        ``model_file``, ``model_sha256``, ``controller_file``, ``controller_sha256``, ``tf``,
+        ``dt``, ``integrator``, ``rtol``, ``atol``, ``flexarm`` (version) and ``recipe_id``
+        (16 hex of the hash of all but the file paths: moving a file changes nothing).
+    """
+    from . import __version__
+    from .lqi import load_controller
+    from .spec import resolve_model_path
+
+    model_path = resolve_model_path(model)
+    spec = load_controller(controller)
+    out = {"model_file": str(model_path), "model_sha256": sha256_file(model_path),
+           "controller_file": spec["path"], "controller_sha256": sha256_file(spec["path"]),
+           "tf": float(tf or spec["tf"]), "dt": float(dt or spec["dt"]),
+           "integrator": integrator, "rtol": float(rtol), "atol": float(atol),
+           "flexarm": __version__}
+    out["recipe_id"] = _digest({k: v for k, v in out.items()
+                                if k not in ("model_file", "controller_file")})[:16]
+    return out
+
+
+def _limit_message(what, n, max_cases, per_case_bytes=None):
+    size = ""
+    if per_case_bytes:
+        size = f", about {n * per_case_bytes / 2**30:.3g} GiB of case files"
+    return (f"{what} has {n:.6g} cases{size}, more than the limit of {max_cases} "
+            "(raise it with --max-cases N, or max_cases= in Python).")
+
+
+def parse_grid(spec, max_cases=MAX_CASES):
     """Parse one grid option ``KEY=VALUES``.
 
     VALUES is a TOML list (``[-0.0707, 0]``, ``[[0, 0, 0], [0.1, 0, 0]]``) or an inclusive
-    range ``START:STOP:COUNT`` (``-0.1:0.1:5`` gives 5 evenly spaced values). Returns
-    (key, list of values).
+    range ``START:STOP:COUNT`` (``-0.1:0.1:5`` gives 5 evenly spaced values); a COUNT above
+    ``max_cases`` is refused before any value is made. Returns (key, list of values).
     """
     key, sep, text = spec.partition("=")
     key, text = key.strip(), text.strip()
@@ -77,17 +146,23 @@ def parse_grid(spec):
         raise SweepError(f"the grid of {key} must be START:STOP:COUNT with numbers, got {text!r}.") from None
     if count < 1 or not (math.isfinite(start) and math.isfinite(stop)):
         raise SweepError(f"the grid of {key} needs finite bounds and COUNT >= 1, got {text!r}.")
+    if count > max_cases:
+        raise SweepError(_limit_message(f"the grid of {key}", count, max_cases))
     return key, [float(v) for v in np.linspace(start, stop, count)]
 
 
-def grid_cases(grid):
-    """Cases of the Cartesian product of a grid {key: [values...]} (keys in the given order)."""
+def grid_cases(grid, max_cases=MAX_CASES):
+    """Cases of the Cartesian product of a grid {key: [values...]} (keys in the given order);
+    a product of more than ``max_cases`` cases is refused before it is made."""
     if not grid:
         raise SweepError("the grid is empty.")
     keys = list(grid)
     for k in keys:
         if not isinstance(grid[k], (list, tuple)) or len(grid[k]) == 0:
             raise SweepError(f"the grid of {k} has no values.")
+    n = math.prod(len(grid[k]) for k in keys)
+    if n > max_cases:
+        raise SweepError(_limit_message("the grid", n, max_cases))
     return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
 
 
@@ -118,48 +193,59 @@ def cases_from_csv(path):
     return cases
 
 
-def _columns(cases):
-    """Summary columns of the overrides: 3-vectors expand to key.x, key.y, key.z."""
-    cols = []
-    for case in cases:
-        for k, v in case.items():
-            names = [f"{k}.{c}" for c in "xyz"] if isinstance(v, list) and len(v) == 3 else [k]
-            for name in names:
-                if name not in cols:
-                    cols.append(name)
-    return cols
-
-
-def _flat(case):
-    out = {}
-    for k, v in case.items():
-        if isinstance(v, list) and len(v) == 3:
-            out.update({f"{k}.{c}": v[i] for i, c in enumerate("xyz")})
-        else:
-            out[k] = v
-    return out
-
 
 # ---------------------------------------------------------------- one case (in a worker)
-_WORKERS = {}  # per process: (model, controller, tf) -> (base model, controller spec)
+_WORKERS = {}  # per process: (model, controller) -> (base model, controller spec)
 
 
-def settling_time(t, phi, fraction=0.02):
-    """First time after which |phi - phi_final| stays within ``fraction`` of max |phi|."""
+def settling_time(t, x, fraction=0.02):
+    """First time after which |x - x_final| stays within ``fraction`` of max |x| (NaN for an
+    empty history)."""
+    t, x = np.asarray(t), np.asarray(x)
     if t.size == 0:
         return float("nan")
-    band = fraction * np.max(np.abs(phi))
-    outside = np.nonzero(np.abs(phi - phi[-1]) > band)[0]
+    band = fraction * np.max(np.abs(x))
+    outside = np.nonzero(np.abs(x - x[-1]) > band)[0]
     return float(t[0] if outside.size == 0 else t[min(outside[-1] + 1, t.size - 1)])
 
 
-def _summary_row(res, wall):
-    s = res.summary()
-    row = {"status": res.status, "message": res.message, "wall_s": wall}
-    for kind in ("peak", "rms", "final"):
-        for f in ("u", "v", "phi"):
-            row[f"{kind}_tip_{f}"] = s[f"{kind}_tip"][f]
-    row["settling_phi_s"] = settling_time(res.t, res.tip["phi"])
+def case_metrics(res):
+    """The summary numbers of one case's result.
+
+    Peak, RMS and final tip deformation (u, v in m; phi in rad), settling times of u, v and
+    phi (2 % of their peak), the residual vibration after the move (the largest |x - x_final|
+    from the move's end on: ``res.metadata["move_end_s"]`` when the result states it, else
+    half the final time tf, the LQI step having settled its joints by then), and the peak
+    input of each joint (``peak_input_<joint>_N_m`` for a revolute joint, ``..._N`` for a
+    prismatic one).
+
+    Returns
+    -------
+    dict
+    """
+    t = np.asarray(res.t)
+    tf = float(res.metadata.get("tf", t[-1] if t.size else 0.0))
+    move_end = res.metadata.get("move_end_s")
+    move_end = float(move_end) if move_end is not None else tf / 2
+    row = {"status": res.status, "message": res.message, "wall_s": float(res.wall_s),
+           "move_end_s": move_end}
+    late = t >= move_end
+    for f, unit in _TIP_UNITS.items():
+        x = np.asarray(res.tip[f], dtype=float)
+        empty = x.size == 0
+        row[f"peak_tip_{f}_{unit}"] = float("nan") if empty else float(np.max(np.abs(x)))
+        row[f"rms_tip_{f}_{unit}"] = float("nan") if empty else float(np.sqrt(np.mean(x**2)))
+        row[f"final_tip_{f}_{unit}"] = float("nan") if empty else float(x[-1])
+        row[f"residual_tip_{f}_{unit}"] = float(np.max(np.abs(x[late] - x[-1]))) \
+            if late.any() else float("nan")
+        row[f"settling_{f}_s"] = settling_time(t, x)
+    tau = np.asarray(res.tau, dtype=float)
+    prismatic = set(res.metadata.get("prismatic", []))
+    for j in range(tau.shape[1] if tau.ndim == 2 else 0):
+        name = res.coordinates[j] if j < len(res.coordinates) else f"joint{j + 1}"
+        unit = "N" if name in prismatic else "N_m"
+        row[f"peak_input_{name}_{unit}"] = float(np.max(np.abs(tau[:, j]))) if tau.shape[0] \
+            else float("nan")
     return row
 
 
@@ -180,46 +266,93 @@ def _prepare(model_spec, controller_spec):
     return _WORKERS[key]
 
 
-def run_case(model_spec, controller_spec, tf, overrides, cases_dir):
-    """Run one case and write its files; returns its summary row. Never raises for a bad
-    case: its status says what went wrong."""
+def _seal(row):
+    """The row as stored: strict-JSON values and a checksum of its content."""
+    row = json_safe(row)
+    row.pop("row_sha256", None)
+    row["row_sha256"] = _digest(row)
+    return row
+
+
+def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
+    """Run one case and write its files (NPZ, then the JSON row that records the NPZ's
+    SHA-256); returns its row. A bad case is a status, never an exception; Ctrl-C is an
+    interrupt, never a status (nothing is written)."""
+    from .interrupts import interrupted
     from .ptp import simulate_task
 
     cid = case_id(overrides)
+    cases_dir = Path(cases_dir)
     start = time.perf_counter()
+    npz_sha = None
     try:
         base, spec = _prepare(model_spec, controller_spec)
         model = base.with_overrides(overrides)
-        _, res = simulate_task(model, spec, tf)
-        res.metadata.update(case_id=cid, case_overrides=_plain(overrides))
-        res.save(Path(cases_dir) / f"{cid}.npz")
-        row = _summary_row(res, res.wall_s)
+        _, res = simulate_task(model, spec, rec["tf"], rec["dt"], rec["integrator"],
+                               rec["rtol"], rec["atol"])
+        res.metadata.update(case_id=cid, case_overrides=_plain(overrides),
+                            recipe_id=rec["recipe_id"])
+        path = res.save(cases_dir / f"{cid}.npz")
+        npz_sha = sha256_file(path)
+        row = case_metrics(res)
     except FlexarmError as exc:
-        row = {m: float("nan") for m in SUMMARY_METRICS}
-        row.update(status="bad_parameters", message=str(exc),
-                   wall_s=time.perf_counter() - start)
-    row = {"case_id": cid, "overrides": _plain(overrides), **row}
-    write_text_atomic(Path(cases_dir) / f"{cid}.json", json.dumps(row, allow_nan=True))
+        row = {"status": "bad_parameters", "message": str(exc),
+               "wall_s": time.perf_counter() - start}
+    except (KeyboardInterrupt, MemoryError):
+        raise
+    except Exception as exc:  # a solver's error on this case (e.g. the Riccati solver's)
+        if interrupted():
+            raise KeyboardInterrupt from None
+        text = str(exc).strip().splitlines()
+        row = {"status": "error", "message": f"{type(exc).__name__}: {text[-1] if text else ''}"[:300],
+               "wall_s": time.perf_counter() - start}
+    row = _seal({"format": FORMAT, "case_id": cid, "overrides": _plain(overrides),
+                 "recipe_id": rec["recipe_id"], **row, "npz_sha256": npz_sha})
+    write_text_atomic(cases_dir / f"{cid}.json", dumps_json(row))
     return row
 
 
-def _done(cases_dir, cid):
+def load_case(cases_dir, overrides, recipe_id=None):
+    """The stored row of a case when its files are whole and its own, else ``None``.
+
+    The JSON must be a row of this format, of this case (id and overrides), unedited (its
+    checksum), of recipe ``recipe_id`` (unless None), and its NPZ (for the statuses that
+    have one) must have the SHA-256 the row records. Never raises.
+    """
+    cid = case_id(overrides)
     path = Path(cases_dir) / f"{cid}.json"
-    if not path.exists():
-        return None
     try:
         row = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        if not isinstance(row, dict) or row.get("format") != FORMAT:
+            return None
+        if row.get("case_id") != cid or row.get("overrides") != json_safe(_plain(overrides)):
+            return None
+        stored = row.get("row_sha256")
+        check = {k: v for k, v in row.items() if k != "row_sha256"}
+        if not isinstance(stored, str) or _digest(check) != stored:
+            return None
+        if row.get("status") not in _STATUSES or not isinstance(row.get("message"), str):
+            return None
+        for m in SUMMARY_METRICS:
+            if m not in ("status", "message") and not (row.get(m) is None or
+                                                      isinstance(row.get(m), (int, float))):
+                return None
+        if recipe_id is not None and row.get("recipe_id") != recipe_id:
+            return None
+        if row["status"] in _WITH_NPZ:
+            digest = row.get("npz_sha256")
+            if not isinstance(digest, str) or sha256_file(path.with_suffix(".npz")) != digest:
+                return None
+        return row
+    except Exception:  # unreadable, not JSON, not text: recompute
         return None
-    if row.get("status") in ("ok", "stroke_limit", "integrator_failure") and \
-            not (Path(cases_dir) / f"{cid}.npz").exists():
-        return None
-    return row
 
 
 # ---------------------------------------------------------------- the sweep
 def sweep(model, controller, cases, out, workers=None, executor="process", scheduler=None,
-          tf=None, progress=True, dask_local=None, plots=True):
+          tf=None, progress=True, dask_local=None, plots=True, dt=None, integrator="cvodes",
+          rtol=1e-6, atol=1e-8, reuse_any=False, max_cases=MAX_CASES, wait=False,
+          metric=None):
     """Run PTP cases and compare them.
 
     Parameters
@@ -229,7 +362,7 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     cases : list of dict
         Override dicts, one per case.
     out : str or Path
-        Output folder: ``cases/``, ``summary.csv`` and plots.
+        Output folder: ``cases/``, ``summary.csv``, ``sweep.json`` and plots.
     workers : int, optional
         Local processes (default: the number of cores).
     executor : {"process", "dask"}
@@ -237,29 +370,64 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
         Address of a running ``dask.distributed`` scheduler (with ``executor="dask"``).
     dask_local : int, optional
         Start a local Dask cluster of this many workers for the run instead.
-    tf : float, optional
-        Final time (default: the controller file's).
+    tf, dt : float, optional
+        Final time and output step (default: the controller file's).
+    integrator : {"cvodes", "idas"}
+    rtol, atol : float
+        The integrator's tolerances.
     progress : bool
         Show a tqdm bar.
     plots : bool
         Write the comparison plots at the end.
+    reuse_any : bool
+        Reuse a finished case made by another recipe (model or controller file, tf, dt,
+        integrator, tolerances, version) instead of recomputing it; its row says
+        ``reused = True`` and keeps its own ``recipe_id``.
+    max_cases : int
+        Refuse more cases than this (the time and disk they would take are beyond reason).
+    wait : bool
+        When another run holds the folder, wait for it instead of refusing.
+    metric : str, optional
+        The summary column the heat maps show (default ``peak_tip_phi_rad``).
 
     Returns
     -------
     list of dict
-        The summary rows in case order.
+        The rows in case order (non-finite numbers as ``None``). A case a worker could not
+        finish (killed by the OS) has status ``"worker_died"`` and no files.
+
+    Raises
+    ------
+    SweepError
+        Bad cases, sizes or executor; OutputError when another run holds ``out``.
+    KeyboardInterrupt
+        After Ctrl-C, once the summary of the finished cases is written.
     """
-    if not cases:
+    if not isinstance(cases, (list, tuple)) or not cases:
         raise SweepError("there are no cases to run.")
     if executor not in ("process", "dask"):
         raise SweepError(f"executor must be 'process' or 'dask', not {executor!r}.")
-    # validate every case before anything runs: a bad key stops the sweep, a bad value is a case
+    if len(cases) > max_cases:
+        raise SweepError(_limit_message("the sweep", len(cases), max_cases))
     from .errors import OverrideError
-    from .lqi import load_controller
+    from .plots import SWEEP_METRIC_DEFAULT, plot_sweep
+
+    numeric = [m for m in SUMMARY_METRICS if m not in ("status", "message")]
+    if metric is not None and metric not in numeric and not metric.startswith("peak_input_"):
+        raise SweepError(f"unknown metric {metric!r}: one of {', '.join(numeric)} or "
+                         "peak_input_<joint>_<unit>.")
     from .spec import apply_overrides, read_model_file
 
+    rec = recipe(model, controller, tf, dt, integrator, rtol, atol)
+    for name in ("tf", "dt", "rtol", "atol"):
+        if not (math.isfinite(rec[name]) and rec[name] > 0):
+            raise SweepError(f"{name} must be a positive finite number, got {rec[name]}.")
+    if rec["tf"] / rec["dt"] > MAX_SAMPLES:
+        raise SweepError(f"tf / dt = {rec['tf']:g} / {rec['dt']:g} s gives {rec['tf'] / rec['dt']:.3g} "
+                         f"output samples per case, more than {MAX_SAMPLES:.0e}: shorten tf or "
+                         "lengthen dt.")
+    # validate every case before anything runs: a bad key stops the sweep, a bad value is a case
     base_raw = read_model_file(model)[0]
-    load_controller(controller)
     for case in cases:
         if not isinstance(case, dict) or not case:
             raise SweepError(f"a case must be a non-empty dict of overrides, got {case!r}.")
@@ -268,20 +436,42 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
         except OverrideError as exc:
             raise SweepError(f"in the cases: {exc}") from None
     out = ensure_dir(out)
+    lock = RunLock(out, "sweep").acquire(wait=wait)
+    try:
+        return _run(model, controller, list(cases), out, rec, workers, executor, scheduler,
+                    dask_local, progress, plots, reuse_any, metric or SWEEP_METRIC_DEFAULT,
+                    plot_sweep)
+    finally:
+        lock.release()
+
+
+def _run(model, controller, cases, out, rec, workers, executor, scheduler, dask_local,
+         progress, plots, reuse_any, metric, plot_sweep):
     cases_dir = ensure_dir(out / "cases")
-    _clean_stale(cases_dir)
+    remove_stale_temporaries(cases_dir)  # we hold the lock: no other run is writing here
+    remove_stale_temporaries(out)
     ids = [case_id(c) for c in cases]
-    rows = {cid: _done(cases_dir, cid) for cid in ids}
-    todo = [(cid, c) for cid, c in zip(ids, cases) if rows[cid] is None]
-    todo = list({cid: (cid, c) for cid, c in todo}.values())  # a repeated case runs once
-    bar = _bar(len(ids), len(ids) - len(todo), progress)
+    by_id = dict(zip(ids, cases))
+
+    def on_disk(cid):
+        row = load_case(cases_dir, by_id[cid], None if reuse_any else rec["recipe_id"])
+        if row is not None:
+            row = dict(row, reused=row.get("recipe_id") != rec["recipe_id"])
+        return row
+
+    rows = {cid: on_disk(cid) for cid in by_id}
+    todo = [(cid, by_id[cid]) for cid in by_id if rows[cid] is None]  # a repeated case runs once
+    bar = _bar(len(by_id), len(by_id) - len(todo), progress)
     failures = sum(1 for r in rows.values() if r and r.get("status") != "ok")
-    interrupted = False
-    running = _execute(todo, model, controller, tf, cases_dir, workers, executor, scheduler,
+    interrupted, died = False, None
+    running = _execute(todo, model, controller, rec, cases_dir, workers, executor, scheduler,
                        dask_local) if todo else iter(())
     try:
         for row in running:
-            rows[row["case_id"]] = row
+            if "_worker_died" in row:
+                died = row["_worker_died"]
+                break
+            rows[row["case_id"]] = dict(row, reused=False)
             failures += row["status"] != "ok"
             if bar is not None:
                 bar.update(1)
@@ -297,27 +487,38 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     finally:
         if bar is not None:
             bar.close()
-    # reached only on success or Ctrl-C; any other failure leaves an earlier summary untouched
-    # what is on disk counts: a worker may have finished a case the interrupt kept us from hearing of
-    for cid in ids:
+    # what is on disk counts: a worker may have finished a case we did not hear of
+    for cid in by_id:
         if rows.get(cid) is None:
-            rows[cid] = _done(cases_dir, cid)
-    finished = [rows[cid] for cid in ids if rows.get(cid) is not None]
+            rows[cid] = on_disk(cid)
+    finished = [rows[cid] for cid in by_id if rows.get(cid) is not None]
     _write_summary(out / "summary.csv", cases, finished)
-    from .io import versions
-
-    write_text_atomic(out / "sweep.json", json.dumps({
-        "model": str(model), "controller": str(controller), "tf": tf, "versions": versions(),
+    reused = [r["case_id"] for r in finished if r.get("reused")]
+    write_text_atomic(out / "sweep.json", dumps_json({
+        "model": str(model), "controller": str(controller), "recipe": rec,
+        "recipe_id": rec["recipe_id"], "tf": rec["tf"], "dt": rec["dt"],
+        "versions": _versions(), "reuse_any": reuse_any, "reused_other_recipe": reused,
         "cases": [{"case_id": cid, "overrides": _plain(c)} for cid, c in zip(ids, cases)],
-        "finished": len(finished)}, indent=1))
+        "finished": len(finished), "interrupted": interrupted,
+        "worker_died": died}, indent=1))
     if interrupted:
         raise KeyboardInterrupt
-    ordered = [rows[cid] for cid in ids]
+    ordered = []
+    for cid in ids:
+        row = rows.get(cid)
+        if row is None:
+            row = {"case_id": cid, "overrides": _plain(by_id[cid]), "status": "worker_died",
+                   "message": died or "not run"}
+        ordered.append(row)
     if plots:
-        from .plots import plot_sweep
-
-        plot_sweep(ordered, cases, out, cases_dir)
+        plot_sweep(ordered, cases, out, cases_dir, metric=metric)
     return ordered
+
+
+def _versions():
+    from .io import versions
+
+    return versions()
 
 
 def _bar(total, initial, progress):
@@ -329,31 +530,47 @@ def _bar(total, initial, progress):
                 dynamic_ncols=True)
 
 
-def _ignore_sigint():
-    """Workers leave Ctrl-C to the parent, which stops them."""
+def _watch_parent(parent):
+    while True:
+        if os.getppid() != parent:
+            os._exit(1)
+        time.sleep(0.5)
+
+
+def _worker_init(parent):
+    """In each pool worker: leave Ctrl-C to the parent (which stops the workers), and end
+    when the parent dies, whatever killed it (SIGKILL, SIGTERM): the kernel's parent-death
+    signal on Linux, and everywhere a thread that watches the parent's pid."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _clean_stale(cases_dir):
-    """Remove temporaries left by cases that were stopped mid-write."""
-    for tmp in Path(cases_dir).glob(".*.tmp.*"):
+    if sys.platform.startswith("linux"):
         try:
-            tmp.unlink()
-        except OSError:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
             pass
+    if os.getppid() != parent:  # the parent died before this line
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+                     name="flexarm-parent-watch").start()
 
 
-def _execute(todo, model, controller, tf, cases_dir, workers, executor, scheduler, dask_local):
-    args = [(str(model), str(controller), tf, c, str(cases_dir)) for _, c in todo]
+def _execute(todo, model, controller, rec, cases_dir, workers, executor, scheduler, dask_local):
+    args = [(str(model), str(controller), c, str(cases_dir), rec) for _, c in todo]
     if executor == "dask":
         yield from _execute_dask(args, scheduler, dask_local or workers)
         return
     n = workers or os.cpu_count() or 1
     if n == 1:
+        from .interrupts import recording
+
         for a in args:
-            yield run_case(*a)
+            with recording():  # Ctrl-C swallowed by CVODES is an interrupt, not a failure
+                row = run_case(*a)
+            yield row
         return
     import multiprocessing
     from concurrent.futures.process import BrokenProcessPool
@@ -364,7 +581,8 @@ def _execute(todo, model, controller, tf, cases_dir, workers, executor, schedule
     if method == "fork":
         _prepare(model, controller)  # built once here; the forked workers inherit it
     ctx = multiprocessing.get_context(method)
-    pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_ignore_sigint)
+    pool = ProcessPoolExecutor(max_workers=min(n, len(args)), mp_context=ctx,
+                               initializer=_worker_init, initargs=(os.getpid(),))
     try:
         futures = [pool.submit(run_case, *a) for a in args]
         for fut in as_completed(futures):
@@ -376,16 +594,25 @@ def _execute(todo, model, controller, tf, cases_dir, workers, executor, schedule
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        workers_alive = list(getattr(pool, "_processes", {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for proc in workers_alive:
-            proc.terminate()
+        _stop(pool)
         raise
     except BrokenProcessPool:
-        raise SweepError("a worker process died (out of memory or killed); finished cases "
-                         "are on disk, run the sweep again to resume.") from None
+        _stop(pool)
+        yield {"_worker_died": "a worker process died (killed by the operating system or out "
+                               "of memory) before these cases finished; run the sweep again "
+                               "to resume"}
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _stop(pool):
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        try:
+            proc.terminate()
+        except (OSError, AttributeError):
+            pass
 
 
 def _execute_dask(args, scheduler, local_workers):
@@ -393,6 +620,9 @@ def _execute_dask(args, scheduler, local_workers):
         from dask.distributed import Client, LocalCluster, as_completed as dask_completed
     except ImportError:
         raise SweepError("the Dask executor needs dask.distributed: pip install 'flexarm[dask]'.") from None
+    import logging
+    import signal
+
     cluster = None
     try:
         if scheduler:
@@ -401,34 +631,57 @@ def _execute_dask(args, scheduler, local_workers):
             except (OSError, TimeoutError) as exc:
                 raise SweepError(f"cannot reach the Dask scheduler at {scheduler} ({exc}).") from None
         else:
-            cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
+            # the local workers inherit an ignored SIGINT: Ctrl-C is the parent's to handle
+            # (it closes the cluster), not a KeyboardInterrupt traceback in every worker
+            previous = signal.getsignal(signal.SIGINT)
+            main = threading.current_thread() is threading.main_thread()
+            if main:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
+                                       processes=True, dashboard_address=None)
+            finally:
+                if main:
+                    signal.signal(signal.SIGINT, previous)
             client = Client(cluster)
         with client:
             futures = [client.submit(run_case, *a, pure=False) for a in args]
             for fut in dask_completed(futures):
                 yield fut.result()
+    except (KeyboardInterrupt, GeneratorExit):
+        for name in ("distributed", "tornado", "asyncio"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+        raise
     finally:
         if cluster is not None:
             cluster.close()
 
 
 def _fmt(v):
+    if v is None:
+        return ""
     if isinstance(v, float):
-        return repr(v)
+        return repr(v) if math.isfinite(v) else ""
     if isinstance(v, (list, dict)):
         return json.dumps(v)
     return str(v)
 
 
 def _write_summary(path, cases, rows):
-    cols = _columns(cases)
-    header = cols + SUMMARY_METRICS
+    cols = case_columns(cases)
+    metrics = [m for m in SUMMARY_METRICS if m != "message"]
+    inputs = []
+    for row in rows:
+        inputs += [k for k in row if k.startswith("peak_input_") and k not in inputs]
+    header = ["case_id"] + cols + metrics + inputs + ["reused", "recipe_id", "message"]
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(header)
     for row in rows:
-        flat = _flat(row["overrides"])
-        w.writerow([_fmt(flat.get(c, "")) for c in cols] + [_fmt(row.get(m, "")) for m in SUMMARY_METRICS])
+        flat = flatten_case(row["overrides"])
+        w.writerow([row["case_id"]] + [_fmt(flat.get(c)) for c in cols]
+                   + [_fmt(row.get(m)) for m in metrics + inputs]
+                   + [_fmt(bool(row.get("reused"))), _fmt(row.get("recipe_id")),
+                      _fmt(row.get("message"))])
     with atomic_path(path) as tmp:
         Path(tmp).write_text(buf.getvalue())

@@ -68,10 +68,12 @@ def test_a_grid_of_four_gives_four_rows_with_their_overrides(grid_run):
     out, cases, rows = grid_run
     summary = read_summary(out)
     assert len(summary) == 4 and [r["status"] for r in summary] == ["ok"] * 4
-    assert list(summary[0])[:3] == ["payload.offset.x", "payload.offset.y", "status"]
+    assert list(summary[0])[:4] == ["case_id", "payload.offset.x", "payload.offset.y", "status"]
     got = {(float(r["payload.offset.x"]), float(r["payload.offset.y"])) for r in summary}
     assert got == {(-0.0707, -0.0707), (-0.0707, 0.0), (0.0, -0.0707), (0.0, 0.0)}
-    for name in ("peak_tip_u", "rms_tip_phi", "final_tip_v", "settling_phi_s", "wall_s", "message"):
+    for name in ("peak_tip_u_m", "rms_tip_phi_rad", "final_tip_v_m", "settling_phi_s",
+                 "settling_u_s", "settling_v_s", "residual_tip_phi_rad", "peak_input_theta1_N_m",
+                 "peak_input_r_N", "wall_s", "message"):
         assert name in summary[0]
     for case in cases:
         assert (out / "cases" / f"{case_id(case)}.npz").exists()
@@ -85,7 +87,7 @@ def test_resuming_recomputes_nothing(grid_run):
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "cases").iterdir()}
     again = sweep("spherical_rrp", "lqi_paper", cases, out, workers=2, tf=TF, progress=False)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cases").iterdir()} == stamps
-    assert [r["final_tip_phi"] for r in again] == [r["final_tip_phi"] for r in rows]
+    assert [r["final_tip_phi_rad"] for r in again] == [r["final_tip_phi_rad"] for r in rows]
 
 
 def test_dask_local_cluster_gives_the_same_numbers(grid_run, tmp_path):
@@ -93,7 +95,8 @@ def test_dask_local_cluster_gives_the_same_numbers(grid_run, tmp_path):
     dask_rows = sweep("spherical_rrp", "lqi_paper", cases[:2], tmp_path, executor="dask",
                       dask_local=2, tf=TF, progress=False)
     for a, b in zip(rows[:2], dask_rows):
-        for key in ("peak_tip_u", "peak_tip_v", "peak_tip_phi", "final_tip_phi", "rms_tip_v"):
+        for key in ("peak_tip_u_m", "peak_tip_v_m", "peak_tip_phi_rad", "final_tip_phi_rad",
+                    "rms_tip_v_m"):
             assert a[key] == b[key], key
 
 
@@ -122,7 +125,7 @@ def test_final_torsion_grows_with_the_offset_distance(tmp_path):
     s = [0.0, 0.25, 0.5, 0.75, 1.0]
     cases = [{"payload.offset": [-0.0707 * k, -0.0707 * k, 0.0]} for k in s]
     rows = sweep("spherical_rrp", "lqi_paper", cases, tmp_path, workers=2, tf=3.0, progress=False)
-    phi = np.array([abs(r["final_tip_phi"]) for r in rows])
+    phi = np.array([abs(r["final_tip_phi_rad"]) for r in rows])
     assert all(r["status"] == "ok" for r in rows)
     assert phi[0] < 1e-4 * phi[-1]
     assert np.all(np.diff(phi) > 0)
