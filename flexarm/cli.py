@@ -17,6 +17,9 @@ from .spec import parse_value
 
 __all__ = ["main"]
 
+MAX_INTERVALS = 5000  # --N x models of an optimisation
+BYTES_PER_INTERVAL = 2 * 2**20  # NLP memory per interval and model, measured (see cmd_optimize)
+
 
 def _add_model_args(p):
     p.add_argument("--model", default="spherical_rrp",
@@ -57,7 +60,9 @@ def _q_arg(model, values):
 
 
 def _print_json(obj):
-    print(json.dumps(obj, indent=None, sort_keys=False))
+    from .io import dumps_json
+
+    print(dumps_json(obj))  # strict JSON: a non-finite number is null, never NaN/Infinity
 
 
 def cmd_fk(args):
@@ -149,14 +154,16 @@ def cmd_sweep(args):
 
     if bool(args.grid) == bool(args.cases):
         raise FlexarmError("give either --grid (one or more) or --cases FILE.csv.")
+    if args.max_cases < 1:
+        raise FlexarmError(f"--max-cases must be at least 1, got {args.max_cases}.")
     if args.grid:
         grid = {}
         for spec in args.grid:
-            key, values = parse_grid(spec)
+            key, values = parse_grid(spec, max_cases=args.max_cases)
             if key in grid:
                 raise FlexarmError(f"--grid names {key} twice.")
             grid[key] = values
-        cases = grid_cases(grid)
+        cases = grid_cases(grid, max_cases=args.max_cases)
     else:
         cases = cases_from_csv(args.cases)
     base = _overrides(args)
@@ -164,22 +171,29 @@ def cmd_sweep(args):
         cases = [{**base, **c} for c in cases]
     if args.workers is not None and args.workers < 1:
         raise FlexarmError(f"--workers must be at least 1, got {args.workers}.")
-    if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
-        raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
+    for name in ("tf", "dt"):
+        v = getattr(args, name)
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise FlexarmError(f"--{name} must be a positive number of seconds, got {v}.")
     executor = "dask" if (args.dask_scheduler or args.dask_local) else "process"
     rows = sweep(args.model, args.controller, cases, args.out, workers=args.workers,
                  executor=executor, scheduler=args.dask_scheduler, dask_local=args.dask_local,
-                 tf=args.tf, progress=not args.json)
+                 tf=args.tf, dt=args.dt, integrator=args.integrator, progress=not args.json,
+                 reuse_any=args.reuse_any, max_cases=args.max_cases, wait=args.wait,
+                 metric=args.metric)
     failed = [r for r in rows if r["status"] != "ok"]
+    reused = sum(1 for r in rows if r.get("reused"))
     if args.json:
-        _print_json({"cases": len(rows), "failed": len(failed), "out": args.out,
-                     "summary": str(Path(args.out) / "summary.csv"),
-                     "rows": [{k: v for k, v in r.items()} for r in rows]})
+        _print_json({"cases": len(rows), "failed": len(failed), "reused_other_recipe": reused,
+                     "out": args.out, "summary": str(Path(args.out) / "summary.csv"),
+                     "rows": rows})
     else:
-        print(f"{len(rows)} cases, {len(failed)} not ok; summary in {Path(args.out) / 'summary.csv'}")
+        extra = f", {reused} reused from another recipe (--reuse-any)" if reused else ""
+        print(f"{len(rows)} cases, {len(failed)} not ok{extra}; summary in "
+              f"{Path(args.out) / 'summary.csv'}")
         for r in failed:
             print(f"  {r['case_id']} {r['overrides']}: {r['status']}: {r['message']}")
-    return 0
+    return 1 if failed and not args.allow_failures else 0
 
 
 def _weights(items):
@@ -214,7 +228,7 @@ def _positive_list(values, what, n):
 
 
 def cmd_optimize(args):
-    from .io import ensure_dir
+    from .io import RunLock, ensure_dir, remove_stale_temporaries
     from .optimal_ptp import run_optimal_ptp, write_results
     from .optimize import Limits
 
@@ -236,6 +250,13 @@ def cmd_optimize(args):
             raise FlexarmError(f"--T must be a positive number of seconds, got {args.T}.")
     if args.N < 2:
         raise FlexarmError(f"--N must be at least 2 intervals, got {args.N}.")
+    n_models = max(1, len(offsets)) + (1 if args.warm_start else 0)
+    if args.N * n_models > MAX_INTERVALS:
+        raise FlexarmError(
+            f"--N {args.N} over {n_models} model(s) needs about "
+            f"{args.N * n_models * BYTES_PER_INTERVAL / 2**30:.3g} GiB for the NLP and its "
+            f"derivatives (measured ~{BYTES_PER_INTERVAL / 2**20:.0f} MiB per interval); at most "
+            f"{MAX_INTERVALS} intervals x models are accepted.")
     objective = _weights(args.objective)
     if T is None and objective.time == 0:
         raise FlexarmError("a free horizon (--T free) needs a time weight, e.g. --objective time=1.")
@@ -249,22 +270,26 @@ def cmd_optimize(args):
     if not (np.isfinite(args.hold) and args.hold > 0):
         raise FlexarmError(f"--hold must be a positive number of seconds, got {args.hold}.")
     out = ensure_dir(args.out)  # before the long solve: an unwritable folder fails now
-    result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
-                             objective=objective, limits=limits, cases=cases, robust=args.robust,
-                             hold=args.hold, warm_start=args.warm_start, progress=not args.json)
-    files = write_results(result, out)
+    with RunLock(out, "optimisation").acquire(wait=args.wait):
+        remove_stale_temporaries(out)  # the lock holder's to remove: no other run writes here
+        result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
+                                 objective=objective, limits=limits, cases=cases,
+                                 robust=args.robust, hold=args.hold,
+                                 warm_start=args.warm_start, progress=not args.json, out=out)
+        files = write_results(result, out)
     s = result.summary
     keys = ("status", "message", "T", "N", "solve_s", "nlp_iterations", "residual_tip",
             "lqi_residual_tip", "tracking_residual_tip", "improvement", "peak_tip",
             "lqi_peak_tip", "peak_tau", "lqi_peak_tau")
     if args.json:
-        _print_json({k: s[k] for k in keys} | {"out": str(out), "files": files})
+        _print_json({k: s.get(k) for k in keys} | {"out": str(out), "files": files})
     else:
         print(f"{s['model']}: {s['status']} ({s['message']}); IPOPT {s['nlp_iterations']} "
               f"iterations in {s['solve_s']:.1f} s; results in {out}")
         for k in ("residual_tip", "lqi_residual_tip"):
-            v = s[k]
-            print(f"  {k}: u = {v['u']:.3e} m, v = {v['v']:.3e} m, phi = {v['phi']:.3e} rad")
+            v = s.get(k) or {}
+            if all(isinstance(v.get(f), float) for f in ("u", "v", "phi")):
+                print(f"  {k}: u = {v['u']:.3e} m, v = {v['v']:.3e} m, phi = {v['phi']:.3e} rad")
     return 0 if s["status"] == "ok" else 1
 
 
@@ -323,8 +348,22 @@ def build_parser():
     dask.add_argument("--dask-local", type=int, metavar="N",
                       help="start a local Dask cluster of N workers for the run")
     p.add_argument("--tf", type=float, help="final time, s (default: the controller file's)")
+    p.add_argument("--dt", type=float, help="output step, s (default: the controller file's)")
+    p.add_argument("--integrator", choices=("cvodes", "idas"), default="cvodes")
     p.add_argument("--out", default="results/sweep")
     p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
+    p.add_argument("--reuse-any", action="store_true",
+                   help="reuse finished cases made by another recipe (model or controller file, "
+                        "tf, dt, integrator, version) instead of recomputing them; their rows "
+                        "say reused")
+    p.add_argument("--max-cases", type=int, default=100000, metavar="N",
+                   help="refuse sweeps of more cases (default 100000)")
+    p.add_argument("--wait", action="store_true",
+                   help="wait for another sweep running in --out instead of refusing")
+    p.add_argument("--metric", default="peak_tip_phi_rad", metavar="NAME",
+                   help="summary column of the heat maps (default peak_tip_phi_rad)")
+    p.add_argument("--allow-failures", action="store_true",
+                   help="exit 0 even when some cases fail (default: exit 1)")
     p.set_defaults(func=cmd_sweep)
     p = sub.add_parser(
         "optimize", help="optimise a PTP manoeuvre on the flexible model, verified by replay",
@@ -359,6 +398,8 @@ def build_parser():
                    help="seconds simulated after T to measure the residual (default 1)")
     p.add_argument("--out", default="results/optimize",
                    help="output folder (default: results/optimize)")
+    p.add_argument("--wait", action="store_true",
+                   help="wait for another optimisation running in --out instead of refusing")
     p.add_argument("--json", action="store_true", help="print one JSON object; no progress bar")
     p.set_defaults(func=cmd_optimize)
     p = sub.add_parser("demo", help="draw the arm's flexible and rigid shapes (PNG)")
@@ -374,8 +415,13 @@ def main(argv=None):
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    from .interrupts import recording
+
     try:
-        return args.func(args)
+        # Ctrl-C inside CasADi (CVODES, IPOPT) becomes KeyboardInterrupt, not a failure; a
+        # symbolic build that keeps the interpreter away for 5 s is left with status 130
+        with recording(exit_after=5.0):
+            return args.func(args)
     except FlexarmError as exc:
         print(f"flexarm: error: {exc}", file=sys.stderr)
         return 2

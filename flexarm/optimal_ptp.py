@@ -2,14 +2,20 @@
 the LQI step of equal duration, and write the result files (used by ``flexarm optimize`` and
 ``scripts/optimise_ptp.py``)."""
 
+import contextlib
 import json
+import os
+import shutil
+import tempfile
+import uuid
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 from .errors import FlexarmError
-from .io import ensure_dir, versions, write_text_atomic
+from .io import dumps_json, ensure_dir, versions, write_text_atomic
 from .optimize import Limits, Objective, optimize_ptp
 from .ptp import build_ptp, design_lqi
 from .verify import Tolerance, verify
@@ -39,7 +45,7 @@ def _worst(dicts):
 def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, T=1.5, N=100,
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
-                    progress=False):
+                    progress=False, out=None, run_id=None):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
@@ -49,6 +55,12 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
 
     ``warm_start="centred"`` first solves the same problem with the payload at its mass
     centre and starts from that solution (an offset payload rarely converges otherwise).
+
+    With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
+    ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
+    the verified run. A replay that fails (e.g. a horizon of 1e6 s) is the status
+    ``"replay_failed"``, not an exception. ``run_id`` (default: random) is written in
+    every file of the run.
 
     Returns
     -------
@@ -74,28 +86,11 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         raise FlexarmError(f"warm_start must be None or 'centred', not {warm_start!r}.")
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
                         robust=robust, warm_start=warm, **kw)
-    checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
-              for i, (m, c) in enumerate(zip(models, ctrls))]
-    failed = [v for v in checks if v.status != "ok"]
-    status = "ok" if not failed else "failed"
-    message = checks[0].message if not failed else "; ".join(
-        f"case {i}: {v.message}" if len(checks) > 1 else v.message
-        for i, v in enumerate(checks) if v.status != "ok")
-    replayed = [v.replay for v in checks]
-    lqis = [v.lqi for v in checks]
-    summary = {
-        "status": status, "message": message, "nlp_status": traj.status,
+    base = {
+        "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,
         "nlp_iterations": traj.iterations, "objective_value": traj.objective,
-        "residual_tip": _worst([r["residual_tip"] for r in replayed]),
-        "lqi_residual_tip": _worst([r["residual_tip"] for r in lqis]),
-        "tracking_residual_tip": _worst([v.tracking["residual_tip"] for v in checks]),
-        "peak_tip": _worst([r["peak_tip"] for r in replayed]),
-        "lqi_peak_tip": _worst([r["peak_tip"] for r in lqis]),
         "peak_tau": np.max(np.abs(traj.tau), axis=0).tolist(),
-        "lqi_peak_tau": np.max([r["peak_tau"] for r in lqis], axis=0).tolist(),
-        "lqi_status": [r["status"] for r in lqis],
-        "agreement": [v.agreement for v in checks],
         "start": list(spec["start"]), "target": list(spec["target"]),
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
@@ -104,11 +99,49 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "transcription": repr(transcription), "parameters": [m.parameters for m in models],
         "versions": versions(),
     }
+    traj.metadata.update({k: base[k] for k in ("run_id", "model", "controller_file", "overrides",
+                                               "cases", "objective", "limits", "start",
+                                               "target", "parameters", "versions")})
+    if out is not None:
+        # the solve is saved before the replay, which may take long or fail
+        pending = dict(base, status="replay_pending",
+                       message="solved; the replay that verifies it has not finished")
+        write_results(OptimalPTP(models, ctrls, traj, [], pending), out)
+    try:
+        checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
+                  for i, (m, c) in enumerate(zip(models, ctrls))]
+    except KeyboardInterrupt:
+        raise
+    except (RuntimeError, MemoryError, ArithmeticError, FlexarmError, np.linalg.LinAlgError) as exc:
+        from .interrupts import raise_if_interrupted
+
+        raise_if_interrupted()
+        text = str(exc).strip().splitlines()
+        summary = dict(base, status="replay_failed",
+                       message=f"the CVODES replay that verifies the solution failed "
+                               f"({type(exc).__name__}: {text[-1][:200] if text else ''}); the "
+                               "NLP's solution is saved but not confirmed")
+        return OptimalPTP(models, ctrls, traj, [], summary)
+    failed = [v for v in checks if v.status != "ok"]
+    status = "ok" if not failed else "failed"
+    message = checks[0].message if not failed else "; ".join(
+        f"case {i}: {v.message}" if len(checks) > 1 else v.message
+        for i, v in enumerate(checks) if v.status != "ok")
+    replayed = [v.replay for v in checks]
+    lqis = [v.lqi for v in checks]
+    summary = dict(base, **{
+        "status": status, "message": message,
+        "residual_tip": _worst([r["residual_tip"] for r in replayed]),
+        "lqi_residual_tip": _worst([r["residual_tip"] for r in lqis]),
+        "tracking_residual_tip": _worst([v.tracking["residual_tip"] for v in checks]),
+        "peak_tip": _worst([r["peak_tip"] for r in replayed]),
+        "lqi_peak_tip": _worst([r["peak_tip"] for r in lqis]),
+        "lqi_peak_tau": np.max([r["peak_tau"] for r in lqis], axis=0).tolist(),
+        "lqi_status": [r["status"] for r in lqis],
+        "agreement": [v.agreement for v in checks],
+    })
     summary["improvement"] = {k: summary["lqi_residual_tip"][k] / summary["residual_tip"][k]
                               if summary["residual_tip"][k] > 0 else float("inf") for k in TIP}
-    traj.metadata.update({k: summary[k] for k in ("model", "controller_file", "overrides",
-                                                  "cases", "objective", "limits", "start",
-                                                  "target", "parameters", "versions")})
     return OptimalPTP(models, ctrls, traj, checks, summary)
 
 
@@ -141,6 +174,10 @@ def _history(model, d, label):
         coordinates=list(model.coordinates), metadata={"prismatic": prismatic}, label=label)
 
 
+RESULT_FILES = ("trajectory.npz", "best_iterate.npz", "summary.json", "comparison.md",
+                "tip.png", "residual.png", "joints.png", "tip_cases.png")
+
+
 def write_results(result, out):
     """Write the result files into ``out`` and return their paths.
 
@@ -148,18 +185,51 @@ def write_results(result, out):
     converged), ``summary.json``, ``comparison.md``, and the figures ``tip.png`` (tip u, v,
     phi), ``residual.png`` (their distance from the static equilibrium, log scale) and
     ``joints.png`` (joint paths and inputs), with both methods overlaid, and for a robust
-    design ``tip_cases.png`` (every case's replay).
+    design ``tip_cases.png`` (every case's replay). A result without verifications (the
+    replay pending or failed) has only the trajectory file and ``summary.json``.
+
+    The files are written into a fresh temporary folder beside them and then moved in; the
+    files of an earlier run that this one does not write are removed, so ``out`` never mixes
+    two runs (each file carries the run's ``run_id``). Hold the folder's
+    :class:`~flexarm.io.RunLock` while calling this.
     """
+    out = ensure_dir(out)
+    s = result.summary
+    s.setdefault("run_id", uuid.uuid4().hex[:12])
+    stage = tempfile.mkdtemp(prefix=f".run-{s['run_id']}.tmp.", dir=out)
+    try:
+        files = _write_into(result, Path(stage))
+        # publish: drop the other run's files, then move this run's in (summary.json last,
+        # so that a summary always describes the files beside it)
+        for name in RESULT_FILES:
+            if name not in {Path(f).name for f in files.values()}:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(out / name)
+        names = sorted((Path(f).name for f in files.values()), key=lambda n: n == "summary.json")
+        for name in names:
+            os.replace(Path(stage) / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return {k: str(out / Path(v).name) for k, v in files.items()}
+
+
+def _write_into(result, out):
     from .plots import plot_joints_and_inputs, plot_residuals, plot_tip_histories
     from .simulate import tip_deformation
 
-    out = ensure_dir(out)
     s = result.summary
     traj = result.trajectory
     name = "trajectory.npz" if s["status"] == "ok" else "best_iterate.npz"
+    traj.metadata["run_id"] = s["run_id"]
+    traj.metadata.pop("warning", None)
     if s["status"] != "ok":
         traj.metadata["warning"] = "not converged or not confirmed by the replay: not a solution"
     files = {"trajectory": str(traj.save(out / name))}
+    files["summary"] = str(out / "summary.json")
+    if not result.verifications:
+        s["files"] = {k: Path(v).name for k, v in files.items()}
+        write_text_atomic(out / "summary.json", dumps_json(s, indent=1))
+        return files
     model, v = result.models[0], result.verifications[0]
     series = {"optimised (CVODES replay, open loop)": _history(model, v.replay, "replay"),
               "optimised + LQI tracking": _history(model, v.tracking, "tracking"),
@@ -179,7 +249,8 @@ def write_results(result, out):
                                                     title="robust design: replay of each case"))
     table = comparison_table(result)
     joints = lambda q: "(" + ", ".join(f"{v:.4g}" for v in q) + ")"  # noqa: E731
-    header = (f"# Optimised PTP vs LQI step\n\n{s['model']}: PTP {joints(s['start'])} -> "
+    header = (f"# Optimised PTP vs LQI step\n\nRun `{s['run_id']}`. "
+              f"{s['model']}: PTP {joints(s['start'])} -> "
               f"{joints(s['target'])} "
               f"(controller file `{s['controller_file']}`) in T = {s['T']:.3g} s, N = {s['N']} "
               f"intervals. Status: **{s['status']}** ({s['message']}). IPOPT: {s['nlp_message']}"
@@ -189,7 +260,6 @@ def write_results(result, out):
     ratios = ", ".join(f"{k} {s['improvement'][k]:.1f}x" for k in TIP)
     text = f"{header}\n{table}\n\nResidual of the LQI step over the optimised replay: {ratios}.\n"
     files["comparison"] = str(write_text_atomic(out / "comparison.md", text))
-    files["summary"] = str(out / "summary.json")
-    s["files"] = files
-    write_text_atomic(out / "summary.json", json.dumps(s, indent=1, default=float))
+    s["files"] = {k: Path(v).name for k, v in files.items()}
+    write_text_atomic(out / "summary.json", dumps_json(s, indent=1))
     return files
