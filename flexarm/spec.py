@@ -172,18 +172,21 @@ def _is_number(x):
 
 
 def _check(where, key, field, value):
-    """Validate one value against its field; returns the cleaned value or raises."""
+    """Validate one value against its field (kind, then range); returns the cleaned value."""
+    clean = _check_kind(where, key, field, value)
+    if field.range is not None:  # issue 12: values the numerics represent
+        lo, hi, unit = field.range
+        if any(not lo <= v <= hi for v in (clean if isinstance(clean, list) else [clean])):
+            raise ModelFileError(f"{where}: key '{key}' must be within [{lo:g}, {hi:g}] {unit}, "
+                                 f"got {value!r}.")
+    return clean
 
+
+def _check_kind(where, key, field, value):
     def bad(what):
         raise ModelFileError(f"{where}: key '{key}' must be {what}, got {value!r}.")
 
     k = field.kind
-    if field.range is not None:  # issue 12: values the numerics represent
-        lo, hi, unit = field.range
-        items = value if isinstance(value, list) else [value]
-        if all(_is_number(v) and math.isfinite(v) for v in items) and \
-                any(not lo <= v <= hi for v in items):
-            bad(f"within [{lo:g}, {hi:g}] {unit}")
     if k in (_N, _P, _NN):
         if not _is_number(value) or not math.isfinite(value):
             bad("a finite number")

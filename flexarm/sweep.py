@@ -117,7 +117,7 @@ def _limit_message(what, n, max_cases, per_case_bytes=None):
     size = ""
     if per_case_bytes:
         size = f", about {n * per_case_bytes / 2**30:.3g} GiB of case files"
-    return (f"{what} has {n:.6g} cases{size}, more than the limit of {max_cases} "
+    return (f"{what} has {n} cases{size}, more than the limit of {max_cases} "
             "(raise it with --max-cases N, or max_cases= in Python).")
 
 
@@ -249,15 +249,16 @@ def case_metrics(res):
     return row
 
 
-def _prepare(model_spec, controller_spec):
-    """Build (once per process) the base model, its derived equations, the rigid design model
-    and the compiled ODE; every case with the same structure reuses them."""
+def _prepare(model_spec, controller_spec, rec):
+    """Build (once per process and recipe) the base model, its derived equations, the rigid
+    design model and the compiled ODE; every case with the same structure reuses them. The
+    files' digests are part of the key: a file edited between two sweeps is read again."""
     from .linearize import reduced_dynamics
     from .lqi import load_controller
     from .model import load_model
     from .simulate import _fast_functions
 
-    key = (str(model_spec), str(controller_spec))
+    key = (str(model_spec), str(controller_spec), rec["model_sha256"], rec["controller_sha256"])
     if key not in _WORKERS:
         base, spec = load_model(model_spec), load_controller(controller_spec)
         reduced_dynamics(base, spec["rigid"])
@@ -286,7 +287,7 @@ def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
     start = time.perf_counter()
     npz_sha = None
     try:
-        base, spec = _prepare(model_spec, controller_spec)
+        base, spec = _prepare(model_spec, controller_spec, rec)
         model = base.with_overrides(overrides)
         _, res = simulate_task(model, spec, rec["tf"], rec["dt"], rec["integrator"],
                                rec["rtol"], rec["atol"])
@@ -296,16 +297,18 @@ def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
         npz_sha = sha256_file(path)
         row = case_metrics(res)
     except FlexarmError as exc:
-        row = {"status": "bad_parameters", "message": str(exc),
-               "wall_s": time.perf_counter() - start}
+        row = {m: float("nan") for m in SUMMARY_METRICS}
+        row.update(status="bad_parameters", message=str(exc),
+                   wall_s=time.perf_counter() - start)
     except (KeyboardInterrupt, MemoryError):
         raise
     except Exception as exc:  # a solver's error on this case (e.g. the Riccati solver's)
         if interrupted():
             raise KeyboardInterrupt from None
         text = str(exc).strip().splitlines()
-        row = {"status": "error", "message": f"{type(exc).__name__}: {text[-1] if text else ''}"[:300],
-               "wall_s": time.perf_counter() - start}
+        row = {m: float("nan") for m in SUMMARY_METRICS}
+        row.update(status="error", message=f"{type(exc).__name__}: {text[-1] if text else ''}"[:300],
+                   wall_s=time.perf_counter() - start)
     row = _seal({"format": FORMAT, "case_id": cid, "overrides": _plain(overrides),
                  "recipe_id": rec["recipe_id"], **row, "npz_sha256": npz_sha})
     write_text_atomic(cases_dir / f"{cid}.json", dumps_json(row))
@@ -579,7 +582,7 @@ def _execute(todo, model, controller, rec, cases_dir, workers, executor, schedul
     # and the workers inherit the model built once in this process
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     if method == "fork":
-        _prepare(model, controller)  # built once here; the forked workers inherit it
+        _prepare(model, controller, rec)  # built once here; the forked workers inherit it
     ctx = multiprocessing.get_context(method)
     pool = ProcessPoolExecutor(max_workers=min(n, len(args)), mp_context=ctx,
                                initializer=_worker_init, initargs=(os.getpid(),))
