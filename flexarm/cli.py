@@ -415,13 +415,22 @@ def main(argv=None):
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from .interrupts import recording
+    from .interrupts import interrupted, recording
 
     try:
         # Ctrl-C inside CasADi (CVODES, IPOPT) becomes KeyboardInterrupt, not a failure; a
         # symbolic build that keeps the interpreter away for 5 s is left with status 130
         with recording(exit_after=5.0):
-            return args.func(args)
+            try:
+                return args.func(args)
+            except (KeyboardInterrupt, FlexarmError):
+                raise
+            except Exception:
+                # a KeyboardInterrupt raised inside a C extension's callback comes out as
+                # another error (SystemError, RuntimeError): after Ctrl-C it is the interrupt
+                if interrupted():
+                    raise KeyboardInterrupt from None
+                raise
     except FlexarmError as exc:
         print(f"flexarm: error: {exc}", file=sys.stderr)
         return 2
