@@ -642,7 +642,8 @@ def _execute_dask(args, scheduler, local_workers):
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
             try:
                 cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
-                                       processes=True, dashboard_address=None)
+                                       processes=True, dashboard_address=None,
+                                       silence_logs=logging.ERROR)
             finally:
                 if main:
                     signal.signal(signal.SIGINT, previous)

@@ -401,6 +401,24 @@ def test_ctrl_c_of_ptp_exits_130_and_writes_no_result(tmp_path):
     assert "Traceback" not in err and not (tmp_path / "ptp.npz").exists()
 
 
+def test_ctrl_c_of_a_dask_local_sweep_prints_no_worker_tracebacks(tmp_path):
+    """Before: Ctrl-C (SIGINT to the terminal's process group) printed KeyboardInterrupt
+    tracebacks from every local Dask worker."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", "--grid",
+                             "payload.mass=0.1:0.5:60", "--tf", "3", "--dask-local", "2",
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "cases").glob("*.json"))) < 2:
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: parent and workers
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert len(summary(out)) == len(list((out / "cases").glob("*.json"))) >= 2
+
+
 # ---------------------------------------------------------------- 5. optimisation outputs
 def test_optimisation_saves_the_solve_before_the_replay_and_never_mixes_runs(tmp_path,
                                                                              monkeypatch):
