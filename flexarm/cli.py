@@ -336,7 +336,13 @@ def build_parser():
                     "--grid 'payload.offset.y=[-0.0707,0]'\n\n"
                     "--cases FILE.csv: one column per key, one row per case (cells are TOML).\n"
                     "Each case is written to OUT/cases/<id>.npz as it finishes; a re-run skips\n"
-                    "cases already there; OUT/summary.csv and the plots are written at the end.")
+                    "cases already there that the same recipe made (model and controller file\n"
+                    "contents, tf, dt, integrator, tolerances, flexarm version) and whose files\n"
+                    "are whole (SHA-256); anything else is recomputed (--reuse-any keeps cases\n"
+                    "of another recipe, marked reused). One sweep per folder at a time.\n"
+                    "OUT/summary.csv (units in the column names), OUT/sweep.json and the plots\n"
+                    "are written at the end, also after Ctrl-C (exit 130). Exit 1 when a case\n"
+                    "failed (--allow-failures: 0).")
     _add_model_args(p)
     p.add_argument("--controller", default="lqi_paper")
     p.add_argument("--grid", action="append", default=[], metavar="KEY=VALUES")

@@ -243,6 +243,19 @@ def test_a_second_sweep_refuses_in_one_sentence_and_leaves_the_temporaries(tmp_p
         holder.wait()
 
 
+def test_a_second_optimisation_into_a_busy_folder_refuses(tmp_path):
+    """Before: two optimize runs into one folder left both trajectory.npz and
+    best_iterate.npz."""
+    holder = _holder(tmp_path, 60)
+    try:
+        out = cli("optimize", "--N", "6", "--out", str(tmp_path))
+        assert out.returncode == 2 and "in use by another sweep" in out.stderr, out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 def test_a_lock_of_a_dead_process_is_taken_over_and_wait_waits(tmp_path):
     holder = _holder(tmp_path, 60)
     holder.kill()  # SIGKILL: the lock file stays, its pid is gone
@@ -367,6 +380,29 @@ def test_recording_chains_to_the_previous_handler_and_restores_it():
         signal.signal(signal.SIGINT, previous)
 
 
+def test_ctrl_c_during_a_long_symbolic_build_ends_the_run_with_130():
+    """Before: a long NLP build ignored SIGINT for 30 s (CasADi's symbolic code does not
+    return to Python). The command line records with exit_after=5 s; here 0.5 s, so the
+    process must end within a few seconds of the signal although the build takes ~45 s."""
+    code = ("import casadi as ca, sys\n"
+            "from flexarm.interrupts import recording\n"
+            "x = ca.SX.sym('x', 300)\n"
+            "e = ca.sumsqr(ca.sin(ca.mtimes(ca.DM.rand(300, 300), x)))\n"
+            "print('building', flush=True)\n"
+            "with recording(exit_after=0.5):\n"
+            "    ca.hessian(e, x)\n"
+            "print('built', flush=True)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "building"
+    time.sleep(0.5)
+    t = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "built" not in out and "interrupted" in err, err
+    assert time.perf_counter() - t < 5  # 0.5 s grace + the watchdog's 50 ms polling
+
+
 def test_ctrl_c_of_a_one_worker_sweep_is_never_stored_as_a_failure(tmp_path):
     """Before (--workers 1): the running case was stored as integrator_failure, the sweep
     went on and exited 0. After: exit 130, every stored case ok, summary = what is on disk."""
@@ -417,6 +453,31 @@ def test_ctrl_c_of_a_dask_local_sweep_prints_no_worker_tracebacks(tmp_path):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert len(summary(out)) == len(list((out / "cases").glob("*.json"))) >= 2
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_ipopt_exits_130_and_writes_no_result(tmp_path):
+    """Before: optimize turned Ctrl-C into "IPOPT did not converge", wrote its files and
+    exited 1. (Slow on a fresh cache: the point derivatives are compiled once, ~3 min.)"""
+    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "optimize", "--set",
+                             "link3.modes.bending=1", "--set", "link3.modes.torsion=1", "--T",
+                             "1.0", "--N", "40", "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    seen = b""
+    deadline = time.time() + 600
+    while b"IPOPT iterations: 2 it" not in seen and time.time() < deadline:
+        chunk = os.read(proc.stderr.fileno(), 4096)
+        if not chunk:
+            break
+        seen += chunk
+    assert b"IPOPT iterations: 2 it" in seen, seen[-2000:]
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    err = err.decode(errors="replace")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    assert not [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")]
 
 
 # ---------------------------------------------------------------- 5. optimisation outputs

@@ -161,7 +161,7 @@ def test_ctrl_c_leaves_every_finished_case_usable_and_resume_completes(tmp_path)
     from flexarm.simulate import SimulationResult
 
     out = tmp_path / "run"
-    args = [sys.executable, "-m", "flexarm.cli", "sweep", "--grid", "payload.mass=0.1:0.5:24",
+    args = [sys.executable, "-m", "flexarm.cli", "sweep", "--grid", "payload.mass=0.1:0.5:48",
             "--tf", "1.0", "--workers", "2", "--out", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -172,13 +172,13 @@ def test_ctrl_c_leaves_every_finished_case_usable_and_resume_completes(tmp_path)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err, err
     done = sorted(p.stem for p in (out / "cases").glob("*.json"))
-    assert 3 <= len(done) < 24, (len(done), err)
+    assert 3 <= len(done) < 48, (len(done), err)
     for stem in done:
         assert SimulationResult.load(out / "cases" / f"{stem}.npz").status == "ok"
     assert len(read_summary(out)) == len(done)
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "cases").glob("*.json")}
     again = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
-    assert len(read_summary(out)) == 24
+    assert len(read_summary(out)) == 48
     assert all((out / "cases" / name).stat().st_mtime_ns == t for name, t in stamps.items())
     assert not list((out / "cases").glob(".*.tmp.*"))
