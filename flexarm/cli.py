@@ -5,7 +5,6 @@ with a non-zero exit status, and no traceback.
 """
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path

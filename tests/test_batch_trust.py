@@ -18,7 +18,7 @@ import pytest
 
 from flexarm.errors import ModelFileError, OutputError, SimulationError, SweepError
 from flexarm.io import RunLock, dumps_json
-from flexarm.sweep import case_id, grid_cases, load_case, parse_grid, sweep
+from flexarm.sweep import grid_cases, load_case, parse_grid, sweep
 
 TF = 0.3  # short runs: files, identity and signals are under test, not the physics
 CASES = [{"payload.mass": 0.2}, {"payload.mass": 0.3}]
