@@ -450,6 +450,22 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
 
 def _run(model, controller, cases, out, rec, workers, executor, scheduler, dask_local,
          progress, plots, reuse_any, metric, plot_sweep):
+    import signal
+
+    main = threading.current_thread() is threading.main_thread()
+    handler = signal.getsignal(signal.SIGINT) if main else None
+    try:
+        return _run_cases(model, controller, cases, out, rec, workers, executor, scheduler,
+                          dask_local, progress, plots, reuse_any, metric, plot_sweep)
+    finally:
+        # a second Ctrl-C is ignored while the workers stop and the summary is written;
+        # the caller's handler is back afterwards (an interactive session keeps its Ctrl-C)
+        if main and handler is not None:
+            signal.signal(signal.SIGINT, handler)
+
+
+def _run_cases(model, controller, cases, out, rec, workers, executor, scheduler, dask_local,
+               progress, plots, reuse_any, metric, plot_sweep):
     cases_dir = ensure_dir(out / "cases")
     remove_stale_temporaries(cases_dir)  # we hold the lock: no other run is writing here
     remove_stale_temporaries(out)

@@ -481,6 +481,7 @@ def test_ctrl_c_during_ipopt_exits_130_and_writes_no_result(tmp_path):
 
 
 # ---------------------------------------------------------------- 5. optimisation outputs
+@pytest.mark.slow
 def test_optimisation_saves_the_solve_before_the_replay_and_never_mixes_runs(tmp_path,
                                                                              monkeypatch):
     """Before: a failed replay lost the finished solve (a traceback, nothing saved), and a
