@@ -16,8 +16,11 @@ from .spec import parse_value
 
 __all__ = ["main"]
 
-MAX_INTERVALS = 5000  # --N x models of an optimisation
-BYTES_PER_INTERVAL = 2 * 2**20  # NLP memory per interval and model, measured (see cmd_optimize)
+MAX_INTERVALS = 2000  # --N x models of an optimisation: about 4.3 GiB of NLP at most
+# NLP memory per interval and model, measured on the paper's arm (9 coordinates, Radau
+# collocation, pointwise derivatives): peak RSS 422 MiB at N = 20 and 510 MiB at N = 60 after
+# one IPOPT iteration, 2.2 MiB per interval (0.9 MiB with one mode per field)
+BYTES_PER_INTERVAL = 2.2 * 2**20
 
 
 def _add_model_args(p):
@@ -254,7 +257,7 @@ def cmd_optimize(args):
         raise FlexarmError(
             f"--N {args.N} over {n_models} model(s) needs about "
             f"{args.N * n_models * BYTES_PER_INTERVAL / 2**30:.3g} GiB for the NLP and its "
-            f"derivatives (measured ~{BYTES_PER_INTERVAL / 2**20:.0f} MiB per interval); at most "
+            f"derivatives (measured ~{BYTES_PER_INTERVAL / 2**20:.1f} MiB per interval); at most "
             f"{MAX_INTERVALS} intervals x models are accepted.")
     objective = _weights(args.objective)
     if T is None and objective.time == 0:

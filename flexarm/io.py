@@ -205,7 +205,14 @@ class RunLock:
         try:
             with os.fdopen(fd, "w") as fh:
                 fh.write(json.dumps(me))
-            os.link(tmp, self.path)
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                raise
+            except OSError:  # a file system without hard links: exclusive creation instead
+                fd2 = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+                with os.fdopen(fd2, "w") as fh:
+                    fh.write(json.dumps(me))
             return True
         except FileExistsError:
             return False

@@ -116,7 +116,7 @@ def recipe(model, controller, tf=None, dt=None, integrator="cvodes", rtol=1e-6, 
 def _limit_message(what, n, max_cases, per_case_bytes=None):
     size = ""
     if per_case_bytes:
-        size = f", about {n * per_case_bytes / 2**30:.3g} GiB of case files"
+        size = f", about {n * per_case_bytes / 2**30:.3g} GiB of case files before compression"
     return (f"{what} has {n} cases{size}, more than the limit of {max_cases} "
             "(raise it with --max-cases N, or max_cases= in Python).")
 
@@ -410,8 +410,6 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
         raise SweepError("there are no cases to run.")
     if executor not in ("process", "dask"):
         raise SweepError(f"executor must be 'process' or 'dask', not {executor!r}.")
-    if len(cases) > max_cases:
-        raise SweepError(_limit_message("the sweep", len(cases), max_cases))
     from .errors import OverrideError
     from .plots import SWEEP_METRIC_DEFAULT, plot_sweep
 
@@ -425,6 +423,10 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
     for name in ("tf", "dt", "rtol", "atol"):
         if not (math.isfinite(rec[name]) and rec[name] > 0):
             raise SweepError(f"{name} must be a positive finite number, got {rec[name]}.")
+    if len(cases) > max_cases:
+        # a case file holds ~40 float64 histories (the paper's arm) of tf / dt samples
+        raise SweepError(_limit_message("the sweep", len(cases), max_cases,
+                                        per_case_bytes=320 * (rec["tf"] / rec["dt"] + 1)))
     if rec["tf"] / rec["dt"] > MAX_SAMPLES:
         raise SweepError(f"tf / dt = {rec['tf']:g} / {rec['dt']:g} s gives {rec['tf'] / rec['dt']:.3g} "
                          f"output samples per case, more than {MAX_SAMPLES:.0e}: shorten tf or "
