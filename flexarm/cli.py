@@ -428,7 +428,8 @@ def main(argv=None):
     try:
         # Ctrl-C inside CasADi (CVODES, IPOPT) becomes KeyboardInterrupt, not a failure; a
         # symbolic build that keeps the interpreter away for 5 s is left with status 130
-        with recording(exit_after=5.0):
+        # (not in a sweep: it writes the summary of the finished cases before it exits)
+        with recording(exit_after=None if args.command == "sweep" else 5.0):
             try:
                 return args.func(args)
             except (KeyboardInterrupt, FlexarmError):
