@@ -319,7 +319,7 @@ def plot_sweep(rows, cases, out, cases_dir, overlay=4, metric=SWEEP_METRIC_DEFAU
         ncol = min(len(shown), 4)
         nrow = int(np.ceil(len(shown) / ncol))
         fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol + 1, 3.6 * nrow),
-                                 squeeze=False)
+                                 squeeze=False, layout="constrained")
         mesh = None
         for p, combo in enumerate(shown):
             ax = axes.ravel()[p]
