@@ -107,15 +107,22 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         pending = dict(base, status="replay_pending",
                        message="solved; the replay that verifies it has not finished")
         write_results(OptimalPTP(models, ctrls, traj, [], pending), out)
-    try:
-        checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
-                  for i, (m, c) in enumerate(zip(models, ctrls))]
-    except KeyboardInterrupt:
-        raise
-    except (RuntimeError, MemoryError, ArithmeticError, FlexarmError, np.linalg.LinAlgError) as exc:
-        from .interrupts import raise_if_interrupted
+    from .interrupts import recording
 
-        raise_if_interrupted()
+    failure = None
+    with recording() as sigint:  # Ctrl-C swallowed by CVODES in the replay is an interrupt
+        try:
+            checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
+                      for i, (m, c) in enumerate(zip(models, ctrls))]
+        except KeyboardInterrupt:
+            raise
+        except (RuntimeError, MemoryError, ArithmeticError, FlexarmError,
+                np.linalg.LinAlgError, SystemError) as exc:
+            failure = exc
+    if sigint.interrupted:
+        raise KeyboardInterrupt
+    if failure is not None:
+        exc = failure
         text = str(exc).strip().splitlines()
         summary = dict(base, status="replay_failed",
                        message=f"the CVODES replay that verifies the solution failed "
