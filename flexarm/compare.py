@@ -9,8 +9,6 @@ residual vibration after the move (the largest distance from that equilibrium af
 
 import csv
 import io
-import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +16,12 @@ import numpy as np
 from .controller_files import controller_from_spec, load_controller
 from .controllers import Controller, as_controller
 from .errors import ControllerError
-from .io import ensure_dir, versions, write_text_atomic
+from .io import dumps_json, ensure_dir, versions, write_text_atomic
 from .model import load_model
 from .outputs import TIP_KEYS, tip_deformation
 from .simulate import simulate
 
-__all__ = ["compare", "comparison_rows", "json_safe", "SETTLING_FRACTION"]
+__all__ = ["compare", "comparison_rows", "SETTLING_FRACTION"]
 
 SETTLING_FRACTION = 0.02
 
@@ -70,17 +68,6 @@ def comparison_rows(model, results, move_time):
             row[f"saturated_{name}_s"] = float(res.stats["saturated_s"][j])
         rows.append(row)
     return rows
-
-
-def json_safe(value):
-    """``value`` with every non-finite float replaced by None (strict JSON)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    return value
 
 
 def _markdown(rows, model, move_time):
@@ -226,8 +213,7 @@ def _write(model, results, rows, move_time, spec, tf, limits, out, plots):
               "tf": tf, "move_time": move_time, "limits": limits, "versions": versions(),
               "controllers": {k: r.metadata["controller"] for k, r in results.items()},
               "rows": rows}
-    files["json"] = str(write_text_atomic(out / "comparison.json",
-                                          json.dumps(json_safe(record), indent=1)))
+    files["json"] = str(write_text_atomic(out / "comparison.json", dumps_json(record, indent=1)))
     if plots:
         from .plots import plot_joints_and_inputs, plot_residuals, plot_tip_histories
 

@@ -31,6 +31,7 @@ import numpy as np
 
 from .controllers import CallableController, as_controller, tracking
 from .errors import ControllerError, SimulationError
+from .interrupts import raise_if_interrupted
 from .io import atomic_path, versions
 from .outputs import Outputs, tip_deformation
 from .references import Reference, trajectory_reference
@@ -474,6 +475,7 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
         try:
             res = F(**args)
         except RuntimeError as exc:
+            raise_if_interrupted()  # CVODES/IDAS swallow Ctrl-C into an error flag
             status = "integrator_failure"
             message = (f"the {loop.integrator.upper()} integration failed after t = {a:.6g} s: "
                        f"{_solver_message(exc)}")
@@ -575,6 +577,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
         try:
             nxt = np.array(F(x0=x_state, p=u_app)["xf"]).ravel()
         except RuntimeError as exc:
+            raise_if_interrupted()
             status = "integrator_failure"
             message = (f"the CVODES integration failed after t = {t_ev:.6g} s: "
                        f"{_solver_message(exc)}")
@@ -756,7 +759,11 @@ def _locate_crossing(dae, integrator, opts, start, t0, span, stroke, post, p=Non
     while hi - lo > 1e-6:
         mid = 0.5 * (lo + hi)
         F = ca.integrator("crossing", integrator, dae, 0.0, mid, opts)
-        x = np.array(F(**args)["xf"]).ravel()
+        try:
+            x = np.array(F(**args)["xf"]).ravel()
+        except RuntimeError:  # Ctrl-C swallowed by CVODES is an interrupt, not a failure
+            raise_if_interrupted()
+            raise
         if _outside(x, stroke):
             hi = mid
         else:

@@ -360,12 +360,23 @@ class JointPD(flexarm.Controller):
         return (x[self.nq:self.nq + 3] - xc) / 0.002
 
 
-def test_a_users_controller_runs_in_simulate_ptp_and_compare(rigid_arm):
+def test_a_users_controller_runs_in_simulate_ptp_sweep_and_compare(rigid_arm, tmp_path):
+    """The README's controller in every study: the same run from simulate and run_ptp
+    (1e-8), a sweep over payload masses (both ok, the heavier payload sagging the arm more
+    at the end), and a comparison with the paper's LQI."""
     c = JointPD(rigid_arm, TARGET, 300.0, 40.0)
     res = flexarm.simulate(rigid_arm, START, 0.3, 0.01, controller=c)
     assert res.status == "ok" and res.xc.shape == (31, 3)
     _, _, again = flexarm.run_ptp("spherical_rrp", c, RIGID, tf=0.3)
     np.testing.assert_allclose(again.q[-1], res.q[-1], atol=1e-8)
+    rows = flexarm.sweep("spherical_rrp", c, [dict(RIGID, **{"payload.mass": m})
+                                              for m in (0.2, 1.0)], tmp_path / "s", workers=1,
+                         tf=0.3, progress=False, plots=False)
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    again = flexarm.sweep("spherical_rrp", c, [dict(RIGID, **{"payload.mass": m})
+                                               for m in (0.2, 1.0)], tmp_path / "s", workers=1,
+                          tf=0.3, progress=False, plots=False)
+    assert again == rows  # resumed: the same controller and task make the same recipe
     table = flexarm.compare(rigid_arm, {"mine": c, "paper": "lqi_paper"}, tf=0.3)
     assert [r["status"] for r in table["rows"]] == ["ok", "ok"]
 

@@ -68,10 +68,12 @@ def test_a_grid_of_four_gives_four_rows_with_their_overrides(grid_run):
     out, cases, rows = grid_run
     summary = read_summary(out)
     assert len(summary) == 4 and [r["status"] for r in summary] == ["ok"] * 4
-    assert list(summary[0])[:3] == ["payload.offset.x", "payload.offset.y", "status"]
+    assert list(summary[0])[:4] == ["case_id", "payload.offset.x", "payload.offset.y", "status"]
     got = {(float(r["payload.offset.x"]), float(r["payload.offset.y"])) for r in summary}
     assert got == {(-0.0707, -0.0707), (-0.0707, 0.0), (0.0, -0.0707), (0.0, 0.0)}
-    for name in ("peak_tip_u", "rms_tip_phi", "final_tip_v", "settling_phi_s", "wall_s", "message"):
+    for name in ("peak_tip_u_m", "rms_tip_phi_rad", "final_tip_v_m", "settling_phi_s",
+                 "settling_u_s", "settling_v_s", "residual_tip_phi_rad", "peak_input_theta1_N_m",
+                 "peak_input_r_N", "wall_s", "message"):
         assert name in summary[0]
     for case in cases:
         assert (out / "cases" / f"{case_id(case)}.npz").exists()
@@ -85,7 +87,7 @@ def test_resuming_recomputes_nothing(grid_run):
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "cases").iterdir()}
     again = sweep("spherical_rrp", "lqi_paper", cases, out, workers=2, tf=TF, progress=False)
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cases").iterdir()} == stamps
-    assert [r["final_tip_phi"] for r in again] == [r["final_tip_phi"] for r in rows]
+    assert [r["final_tip_phi_rad"] for r in again] == [r["final_tip_phi_rad"] for r in rows]
 
 
 def test_dask_local_cluster_gives_the_same_numbers(grid_run, tmp_path):
@@ -93,7 +95,8 @@ def test_dask_local_cluster_gives_the_same_numbers(grid_run, tmp_path):
     dask_rows = sweep("spherical_rrp", "lqi_paper", cases[:2], tmp_path, executor="dask",
                       dask_local=2, tf=TF, progress=False)
     for a, b in zip(rows[:2], dask_rows):
-        for key in ("peak_tip_u", "peak_tip_v", "peak_tip_phi", "final_tip_phi", "rms_tip_v"):
+        for key in ("peak_tip_u_m", "peak_tip_v_m", "peak_tip_phi_rad", "final_tip_phi_rad",
+                    "rms_tip_v_m"):
             assert a[key] == b[key], key
 
 
@@ -122,7 +125,7 @@ def test_final_torsion_grows_with_the_offset_distance(tmp_path):
     s = [0.0, 0.25, 0.5, 0.75, 1.0]
     cases = [{"payload.offset": [-0.0707 * k, -0.0707 * k, 0.0]} for k in s]
     rows = sweep("spherical_rrp", "lqi_paper", cases, tmp_path, workers=2, tf=3.0, progress=False)
-    phi = np.array([abs(r["final_tip_phi"]) for r in rows])
+    phi = np.array([abs(r["final_tip_phi_rad"]) for r in rows])
     assert all(r["status"] == "ok" for r in rows)
     assert phi[0] < 1e-4 * phi[-1]
     assert np.all(np.diff(phi) > 0)
@@ -158,7 +161,7 @@ def test_ctrl_c_leaves_every_finished_case_usable_and_resume_completes(tmp_path)
     from flexarm.simulate import SimulationResult
 
     out = tmp_path / "run"
-    args = [sys.executable, "-m", "flexarm.cli", "sweep", "--grid", "payload.mass=0.1:0.5:24",
+    args = [sys.executable, "-m", "flexarm.cli", "sweep", "--grid", "payload.mass=0.1:0.5:48",
             "--tf", "1.0", "--workers", "2", "--out", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -169,13 +172,13 @@ def test_ctrl_c_leaves_every_finished_case_usable_and_resume_completes(tmp_path)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err, err
     done = sorted(p.stem for p in (out / "cases").glob("*.json"))
-    assert 3 <= len(done) < 24, (len(done), err)
+    assert 3 <= len(done) < 48, (len(done), err)
     for stem in done:
         assert SimulationResult.load(out / "cases" / f"{stem}.npz").status == "ok"
     assert len(read_summary(out)) == len(done)
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "cases").glob("*.json")}
     again = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
-    assert len(read_summary(out)) == 24
+    assert len(read_summary(out)) == 48
     assert all((out / "cases" / name).stat().st_mtime_ns == t for name, t in stamps.items())
     assert not list((out / "cases").glob(".*.tmp.*"))
