@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from .errors import FlexarmError
 from .spec import parse_value
 
@@ -40,6 +41,19 @@ def _load(args):
     from .model import load_model
 
     return load_model(args.model, _overrides(args))
+
+
+def _resolve_controller(args):
+    """``--controller`` as given, or the bundled controller file whose ``model`` key names the
+    chosen model (its file's ``name``)."""
+    if args.controller is not None:
+        return args.controller
+    from .resources import controller_for
+    from .spec import read_model_file
+
+    _, clean, _ = read_model_file(args.model, _overrides(args))
+    args.controller = controller_for(clean["name"])
+    return args.controller
 
 
 def _default_q(model):
@@ -123,6 +137,7 @@ def cmd_ptp(args):
     if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
         raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
     out = ensure_dir(args.out)
+    _resolve_controller(args)
     model, ctrl, res = run_ptp(args.model, args.controller, overrides, args.tf, args.integrator)
     res.save(out / "ptp.npz", csv_too=args.csv)
     label = "offset payload" if any(model.parameters.get("payload", {}).get("offset_m", [0])) \
@@ -167,6 +182,7 @@ def cmd_sweep(args):
     if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
         raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
     executor = "dask" if (args.dask_scheduler or args.dask_local) else "process"
+    _resolve_controller(args)
     rows = sweep(args.model, args.controller, cases, args.out, workers=args.workers,
                  executor=executor, scheduler=args.dask_scheduler, dask_local=args.dask_local,
                  tf=args.tf, progress=not args.json)
@@ -249,6 +265,7 @@ def cmd_optimize(args):
     if not (np.isfinite(args.hold) and args.hold > 0):
         raise FlexarmError(f"--hold must be a positive number of seconds, got {args.hold}.")
     out = ensure_dir(args.out)  # before the long solve: an unwritable folder fails now
+    _resolve_controller(args)
     result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                              objective=objective, limits=limits, cases=cases, robust=args.robust,
                              hold=args.hold, warm_start=args.warm_start, progress=not args.json)
@@ -268,12 +285,38 @@ def cmd_optimize(args):
     return 0 if s["status"] == "ok" else 1
 
 
+CONTROLLER_HELP = ("controller TOML path or bundled name (default: the bundled controller file "
+                   "whose 'model' key names the model; flexarm list shows them)")
+
+
+def cmd_list(args):
+    from .resources import describe_bundled
+
+    models, controllers = describe_bundled("models"), describe_bundled("controllers")
+    if args.json:
+        _print_json({"models": [{"name": n, "description": d} for n, d, _ in models],
+                     "controllers": [{"name": n, "description": d, "model": m}
+                                     for n, d, m in controllers]})
+        return 0
+    print("models (--model NAME):")
+    for name, description, _ in models:
+        print(f"  {name:24s} {description}")
+    print("controller files (--controller NAME):")
+    for name, description, model in controllers:
+        print(f"  {name:24s} [{model or 'no model key'}] {description}")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="flexarm",
         description="Flexible robot manipulators by the structural flexibility matrix method.",
     )
+    parser.add_argument("--version", action="version", version=f"flexarm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser("list", help="the bundled models and controller files, with descriptions")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_list)
     p = sub.add_parser("fk", help="forward kinematics: the frames of a configuration")
     _add_model_args(p)
     p.add_argument("--q", type=float, nargs="+", metavar="Q",
@@ -288,8 +331,7 @@ def build_parser():
     p.set_defaults(func=cmd_modes)
     p = sub.add_parser("ptp", help="LQI point-to-point manoeuvre of the full nonlinear model")
     _add_model_args(p)
-    p.add_argument("--controller", default="lqi_paper",
-                   help="controller TOML path or bundled name (default: lqi_paper)")
+    p.add_argument("--controller", default=None, help=CONTROLLER_HELP)
     p.add_argument("--offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m (sets payload.offset)")
     p.add_argument("--tf", type=float, help="final time, s (default: the controller file's)")
@@ -313,7 +355,7 @@ def build_parser():
                     "Each case is written to OUT/cases/<id>.npz as it finishes; a re-run skips\n"
                     "cases already there; OUT/summary.csv and the plots are written at the end.")
     _add_model_args(p)
-    p.add_argument("--controller", default="lqi_paper")
+    p.add_argument("--controller", default=None, help=CONTROLLER_HELP)
     p.add_argument("--grid", action="append", default=[], metavar="KEY=VALUES")
     p.add_argument("--cases", metavar="FILE.csv")
     p.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
@@ -334,8 +376,8 @@ def build_parser():
                     "Writes trajectory.npz (best_iterate.npz when the result does not stand), "
                     "summary.json, comparison.md, tip.png and joints.png into --out.")
     _add_model_args(p)
-    p.add_argument("--controller", default="lqi_paper",
-                   help="controller TOML (start, target and the LQI weights; default: lqi_paper)")
+    p.add_argument("--controller", default=None,
+                   help="controller TOML (start, target and the LQI weights); " + CONTROLLER_HELP)
     p.add_argument("--T", default="1.5", metavar="S",
                    help="manoeuvre time, s, or 'free' (needs --objective time=W; default 1.5)")
     p.add_argument("--N", type=int, default=100, help="input intervals (default 100)")

@@ -15,11 +15,10 @@ import numpy as np
 
 from .errors import ControllerError
 from .linearize import linearize
+from .resources import bundled_file
 from .spec import read_toml
 
-__all__ = ["LQIController", "lqi", "load_controller", "CONTROLLERS_DIR"]
-
-CONTROLLERS_DIR = Path(__file__).resolve().parent.parent / "controllers"
+__all__ = ["LQIController", "lqi", "load_controller"]
 
 
 @dataclass
@@ -141,12 +140,12 @@ def load_controller(spec):
     """
     path = Path(spec)
     if not (path.suffix == ".toml" or path.exists()):
-        path = CONTROLLERS_DIR / f"{spec}.toml"
+        path = bundled_file("controllers", str(spec)) or path
     if not path.exists():
         raise ControllerError(f"controller file {spec} does not exist.")
     raw = read_toml(path, ControllerError)
-    known = {"name", "description", "kind", "rigid", "Q_diag", "R_diag", "start", "target", "tf",
-             "dt"}
+    known = {"name", "description", "model", "kind", "rigid", "Q_diag", "R_diag", "start", "target",
+             "tf", "dt"}
     for key in raw:
         if key not in known:
             raise ControllerError(f"{path}: unknown key '{key}' (known keys: {', '.join(sorted(known))}).")

@@ -16,11 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import ModelFileError, OverrideError
+from .resources import bundled_files
 
-__all__ = ["MODELS_DIR", "resolve_model_path", "read_model_file", "read_toml", "apply_overrides",
+__all__ = ["resolve_model_path", "read_model_file", "read_toml", "apply_overrides",
            "parse_value"]
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 _LINK = re.compile(r"^link([1-9][0-9]*)$")
 _COMPONENTS = {"x": 0, "y": 1, "z": 2}
 
@@ -141,13 +141,13 @@ def resolve_model_path(spec):
     """Path of a model given as a TOML path or as the name of a bundled model."""
     path = Path(spec)
     if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
+        if not path.exists():  # a folder or an unreadable file: read_toml says which
             raise ModelFileError(f"model file {spec} does not exist.")
         return path
-    bundled = MODELS_DIR / f"{spec}.toml"
-    if bundled.is_file():
-        return bundled
-    names = ", ".join(sorted(p.stem for p in MODELS_DIR.glob("*.toml")))
+    bundled = bundled_files("models")
+    if str(spec) in bundled:
+        return bundled[str(spec)]
+    names = ", ".join(bundled) or "(none: the bundled models are missing from this install)"
     raise ModelFileError(f"no model named {spec!r}: give a TOML path or one of {names}.")
 
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from flexarm import ModelFileError, OverrideError, StateError, load_model
-from flexarm.spec import MODELS_DIR
+from flexarm.resources import bundled_file
 
-BASE = (MODELS_DIR / "spherical_rrp.toml").read_text()
+BASE = bundled_file("models", "spherical_rrp").read_text()
 
 
 def write(tmp_path, text, name="arm.toml"):

@@ -1,0 +1,1 @@
+"""Bundled controller files (TOML): installed as the package flexarm.data.controllers."""

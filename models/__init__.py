@@ -1,0 +1,1 @@
+"""Bundled robot model files (TOML): installed as the package flexarm.data.models."""
