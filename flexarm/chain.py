@@ -19,10 +19,11 @@ import casadi as ca
 import numpy as np
 
 from . import transforms as tf
-from .beams import BendingModes, SineModes, SlopeModes, shortening_matrices
+from .beams import BendingModes, SineModes, SlopeModes, gram_matrix, shortening_matrices
 from .errors import ModelFileError
 
-__all__ = ["Parameters", "Joint", "Segment", "Link", "Body", "Chain"]
+__all__ = ["Parameters", "Joint", "Segment", "Section", "Link", "Body", "Chain",
+           "rectangle_torsion_constant"]
 
 # Beam-canonical axes (eq. 6: neutral axis along x) -> link axes. For a link along z the
 # first bending plane (beam y) is the link's x, the second (beam z) its y, torsion about z.
@@ -104,6 +105,32 @@ class Segment:
     rotation: str = "small"
     names: dict = field(default_factory=dict)
     offset: int = 0  # index of this segment's first coordinate in q
+    shear: str = "dynamic"  # Timoshenko: "dynamic" (rotation coordinates) or "quasi-static"
+    stiffness: tuple = (0, 0, 0)  # (E I0, E I1, kappa G A): the quasi-static shear needs them
+
+    @property
+    def quasi_static_shear(self):
+        """A Timoshenko segment whose section rotations follow its deflections statically."""
+        return self.timoshenko and self.shear == "quasi-static"
+
+    def shear_rotation(self, y, length, plane):
+        """Quasi-static shear: the rotation coordinates x (slope shapes, 1 at the tip) of one
+        bending plane that make the strain energy stationary for its deflection coordinates y,
+
+            (EI/L K_pp' + kappa G A L K_pp) x = kappa G A K_vp^T y,
+
+        K_pp' = int Theta' Theta'^T, K_pp = int Theta Theta^T, K_vp = int Phi' Theta^T (dxi).
+        The shear is then in equilibrium at every instant (its own inertia, the rotary inertia
+        of the rotation beyond what the deflection carries, is neglected), which removes the
+        shear-dominated modes (near 94 kHz on revolute_prismatic) and keeps shear flexibility
+        and rotary inertia in the bending modes."""
+        shapes = BendingModes(y.numel())
+        rot = SlopeModes(shapes.n)
+        EI, kGA = self.stiffness[plane], self.stiffness[2]
+        A = (EI / length * ca.DM(gram_matrix(rot, rot, 32, 1, 1))
+             + kGA * length * ca.DM(gram_matrix(rot, rot, 32, 0, 0)))
+        B = kGA * ca.DM(gram_matrix(shapes, rot, 32, 1, 0)).T
+        return ca.solve(A, ca.mtimes(B, y))
 
     @cached_property
     def shapes(self):
@@ -111,7 +138,7 @@ class Segment:
         out = []
         for plane in range(2):
             out.append((BendingModes(self.bending[plane]), "bend", plane))
-        if self.timoshenko:
+        if self.timoshenko and not self.quasi_static_shear:
             for plane in range(2):
                 out.append((SlopeModes(self.bending[plane]), "rot", plane))
         out.append((SineModes(self.torsion), "torsion", 0))
@@ -158,7 +185,19 @@ class Segment:
         w = value("bend", 1)
         dv = value("bend", 0, 1) / length
         dw = value("bend", 1, 1) / length
-        if self.timoshenko:
+        if self.quasi_static_shear:
+            psi = []
+            for plane in range(2):
+                if ("bend", plane) not in fields:
+                    psi.append(0)
+                    continue
+                shapes, sl = fields[("bend", plane)]
+                x = self.shear_rotation(q[sl], length, plane)
+                rot = SlopeModes(shapes.n)
+                psi.append(ca.dot(ca.DM(rot(xi)[:, 0]), x)
+                           + h * ca.dot(ca.DM(rot(xi, 1)[:, 0]), x))
+            psi_y, psi_z = psi
+        elif self.timoshenko:
             psi_y, psi_z = value("rot", 0), value("rot", 1)
         else:
             psi_y, psi_z = dv, dw
@@ -175,6 +214,79 @@ class Segment:
                 u = u - (ca.mtimes([qs.T, S, qs]) + h * slope**2) / (2 * length)
         return tf.beam_flexibility_matrix(xi * length + delta, u, v, w, psi_x, psi_y, psi_z,
                                           rotation=self.rotation)
+
+
+def rectangle_torsion_constant(width, height, terms=50):
+    """Saint-Venant torsion constant of a solid w x h rectangle, m^4 (Timoshenko & Goodier):
+
+        J = (a b^3 / 3) [1 - (192 / pi^5) (b / a) sum_{n odd} tanh(n pi a / (2 b)) / n^5],
+
+    a = max(w, h), b = min(w, h). The series converges as n^-5: 50 terms leave < 1e-12.
+    """
+    a, b = max(width, height), min(width, height)
+    n = np.arange(1, 2 * terms, 2, dtype=float)
+    series = np.sum(np.tanh(n * np.pi * a / (2 * b)) / n**5)
+    return a * b**3 / 3 * (1 - 192 / np.pi**5 * (b / a) * series)
+
+
+@dataclass(frozen=True)
+class Section:
+    """A beam's cross-section: a solid round, a tube or a solid rectangle.
+
+    ``width`` lies along the beam's y axis (the first bending plane's deflection), ``height``
+    along its z axis. The section is symmetric, so its shear centre is its centroid and
+    bending and torsion do not couple. Neglected: warping of the section (a rectangle under
+    torsion warps; restraining that at the clamp would stiffen it, Vlasov), shear lag, and
+    the change of the section under strain (Poisson).
+    """
+
+    shape: str  # "round" | "tube" | "rectangle"
+    diameter: float = 0.0
+    inner_diameter: float = 0.0
+    width: float = 0.0
+    height: float = 0.0
+
+    @staticmethod
+    def from_spec(spec):
+        """The section of a validated flexible-link table."""
+        if spec.get("width") is not None:
+            return Section("rectangle", width=spec["width"], height=spec["height"])
+        if spec.get("inner_diameter"):
+            return Section("tube", spec["diameter"], spec["inner_diameter"])
+        return Section("round", spec["diameter"])
+
+    @property
+    def area(self):
+        if self.shape == "rectangle":
+            return self.width * self.height
+        return np.pi * (self.diameter**2 - self.inner_diameter**2) / 4
+
+    @property
+    def second_moments(self):
+        if self.shape == "rectangle":
+            return (self.height * self.width**3 / 12, self.width * self.height**3 / 12)
+        i = np.pi * (self.diameter**4 - self.inner_diameter**4) / 64
+        return (i, i)
+
+    @property
+    def torsion_constant(self):
+        if self.shape == "rectangle":
+            return rectangle_torsion_constant(self.width, self.height)
+        return np.pi * (self.diameter**4 - self.inner_diameter**4) / 32
+
+    @property
+    def size(self):
+        """The section's largest outer dimension, m."""
+        return self.diameter if self.shape != "rectangle" else max(self.width, self.height)
+
+    def describe(self):
+        """Plain description with the numbers, SI."""
+        if self.shape == "rectangle":
+            return {"shape": "rectangle", "width_m": self.width, "height_m": self.height}
+        out = {"shape": self.shape, "diameter_m": self.diameter}
+        if self.shape == "tube":
+            out["inner_diameter_m"] = self.inner_diameter
+        return out
 
 
 @dataclass
@@ -194,7 +306,7 @@ class Link:
     E: float = 0.0
     G: float = 0.0
     density: float = 0.0
-    diameter: float = 0.0
+    section: "Section" = None
     shear_factor: float = 0.9
     structural_damping: float = 0.0
     quadrature: int = 8
@@ -202,17 +314,25 @@ class Link:
 
     @property
     def area(self):
-        return np.pi * self.diameter**2 / 4
+        """Area of the cross-section, m^2."""
+        return self.section.area
 
     @property
-    def second_moment(self):
-        """I of the solid round section about a diameter, m^4."""
-        return np.pi * self.diameter**4 / 64
+    def second_moments(self):
+        """(I0, I1) of the cross-section, m^4: I0 = int y^2 dA stiffens the first bending plane
+        (deflection along the beam's y), I1 = int z^2 dA the second."""
+        return self.section.second_moments
 
     @property
     def polar_moment(self):
-        """J of the solid round section, m^4."""
-        return np.pi * self.diameter**4 / 32
+        """Polar moment I0 + I1 of the cross-section, m^4: the sections' torsional inertia."""
+        return sum(self.section.second_moments)
+
+    @property
+    def torsion_constant(self):
+        """Saint-Venant torsion constant J of the cross-section, m^4 (GJ is the torsional
+        stiffness)."""
+        return self.section.torsion_constant
 
     @property
     def axis_matrix(self):
@@ -295,13 +415,15 @@ class Chain:
         link = Link(
             name, i, True, spec["axis"], spec["length"], prismatic,
             E=P.add(f"{name}.E", spec["E"]), G=P.add(f"{name}.G", spec["G"]),
-            density=P.add(f"{name}.density", spec["density"]), diameter=spec["diameter"],
+            density=P.add(f"{name}.density", spec["density"]), section=Section.from_spec(spec),
             shear_factor=P.add(f"{name}.shear_factor", spec["shear_factor"]),
             structural_damping=P.add(f"{name}.structural_damping", spec["structural_damping"]),
             quadrature=spec["quadrature"],
         )
         modes, given = spec["modes"], spec["names"]
         bending = tuple(modes["bending"])
+        I0, I1 = link.second_moments
+        stiffness = (link.E * I0, link.E * I1, link.shear_factor * link.G * link.area)
         timoshenko = spec["theory"] == "timoshenko"
         plane_letters = ("v", "w") if spec["axis"] == "x" else ("u", "v")
         defaults = {
@@ -323,7 +445,8 @@ class Chain:
             }
             seg = Segment(part, flexible, bending if flexible else (0, 0),
                           modes["torsion"] if flexible else 0, modes["axial"] if flexible else 0,
-                          timoshenko, spec["shortening"], spec["rotation"], seg_names, offset)
+                          timoshenko, spec["shortening"], spec["rotation"], seg_names, offset,
+                          shear=spec["shear"], stiffness=stiffness)
             offset += seg.n
             link.segments.append(seg)
         return link, offset
@@ -425,6 +548,13 @@ class Chain:
         out["tip"] = pairs[-1][1]
         return out
 
+    def numeric(self, expr):
+        """``expr`` with the parameter symbols replaced by their values. Frames depend on
+        parameters only through a quasi-static shear (its rotations follow EI / kappa G A);
+        the kinematic Functions of q alone take them so."""
+        P = self.params
+        return ca.substitute(expr, P.vector, ca.DM(P.value_vector()))
+
     @cached_property
     def q_symbol(self):
         return ca.SX.sym("q", self.nq)
@@ -434,7 +564,7 @@ class Chain:
         q = self.q_symbol
         frames = self.frames(q)
         names = list(frames)
-        return ca.Function("frames", [q], [frames[n] for n in names], ["q"], names)
+        return ca.Function("frames", [q], [self.numeric(frames[n]) for n in names], ["q"], names)
 
     def station_function(self, link_index, part="outside", xi=1.0):
         """CasADi Function q -> 4x4 frame in {0} of a station of one link's segment."""
@@ -447,7 +577,7 @@ class Chain:
         if part not in segs:
             raise ValueError(f"{link.name} has no {part!r} part (it has {', '.join(segs)}).")
         T = self.segment_frame(q, base, link, segs[part], float(xi))
-        return ca.Function("station", [q], [T], ["q"], ["T"])
+        return ca.Function("station", [q], [self.numeric(T)], ["q"], ["T"])
 
 
 def centerline_function(chain, points=21):
@@ -477,4 +607,4 @@ def centerline_function(chain, points=21):
             cols.append(pairs[i + 1][0][:3, 3])
         lines.append(ca.horzcat(*cols))
     names = [link.name for link in chain.links]
-    return ca.Function("centerline", [q], lines, ["q"], names)
+    return ca.Function("centerline", [q], [chain.numeric(line) for line in lines], ["q"], names)

@@ -28,11 +28,19 @@ def _add_model_args(p):
 
 
 def _overrides(args):
+    return _key_values(args.overrides, "--set")
+
+
+def _warm_start(items):
+    return None if items is None else _key_values(items, "--warm-start")
+
+
+def _key_values(items, option):
     out = {}
-    for item in args.overrides:
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise FlexarmError(f"--set takes KEY=VALUE, got {item!r}.")
+            raise FlexarmError(f"{option} takes KEY=VALUE, got {item!r}.")
         out[key.strip()] = parse_value(value.strip())
     return out
 
@@ -110,9 +118,13 @@ def cmd_demo(args):
 
     model = _load(args)
     q = _default_q(model)
-    q[: model.ntau] = [0.6, 0.5, 0.5][: model.ntau] if model.name == "spherical_rrp" else q[: model.ntau]
-    if model.flexible_index:
-        q[model.flexible_index[0]] = 0.05  # a visible first-mode deflection
+    for j, joint in enumerate(model.chain.joints):
+        if joint.type == "revolute":
+            q[j] = 0.5  # rad: a pose off the zero configuration, every joint turned
+    for link in model.chain.links:  # a visible first-mode deflection of each flexible link
+        for seg in link.segments[:1]:
+            if seg.n:
+                q[seg.offset] = 0.1 * link.length
     out = Path(args.out)
     path = plot_arm_shapes(model, q, out / f"{model.name}_shapes.png")
     print(f"wrote {path}")
@@ -140,9 +152,11 @@ def cmd_ptp(args):
     _resolve_controller(args)
     model, ctrl, res = run_ptp(args.model, args.controller, overrides, args.tf, args.integrator)
     res.save(out / "ptp.npz", csv_too=args.csv)
-    label = "offset payload" if any(model.parameters.get("payload", {}).get("offset_m", [0])) \
-        else "payload at its mass centre"
-    plot_tip_histories({label: res}, out / "tip.png", title=f"{model.name}: tip deformation")
+    label = model.name + ("" if not model.overrides else " with " + ", ".join(
+        f"{k} = {v}" for k, v in model.overrides.items()))
+    fields = model.tip_fields()
+    plot_tip_histories({label: res}, out / "tip.png", fields=fields,
+                       title=f"{model.name}: tip deformation ({Path(str(args.controller)).stem})")
     plot_joints_and_inputs({label: res}, out / "joints.png")
     if not args.no_animation:
         animate_arm(model, res, out / "arm.gif")
@@ -155,7 +169,9 @@ def cmd_ptp(args):
               f"({res.stats['nsteps']} steps); results in {out}")
         for k in ("peak_tip", "final_tip", "rms_tip"):
             v = summary[k]
-            print(f"  {k}: u = {v['u']:.4e} m, v = {v['v']:.4e} m, phi = {v['phi']:.4e} rad")
+            print(f"  {k}: " + ", ".join(
+                f"{f['key']} ({f['short']}) = {v[f['key']]:.4e} {'rad' if f['key'] == 'phi' else 'm'}"
+                for f in fields))
     return 0 if res.status == "ok" else 1
 
 
@@ -256,10 +272,15 @@ def cmd_optimize(args):
     if T is None and objective.time == 0:
         raise FlexarmError("a free horizon (--T free) needs a time weight, e.g. --objective time=1.")
     limits = Limits()
-    for name, key in (("tau", "tau_max"), ("rate", "rate_max")):
-        value = _positive_list(getattr(args, key), f"--{key.replace('_', '-')}", len(limits.tau))
-        if value is not None:
-            setattr(limits, name, value)
+    if args.tau_max is not None or args.rate_max is not None:
+        from .spec import read_model_file
+
+        _, clean, _ = read_model_file(args.model, overrides)
+        nj = len(clean["joints"]["names"])
+        for name, key in (("tau", "tau_max"), ("rate", "rate_max")):
+            value = _positive_list(getattr(args, key), f"--{key.replace('_', '-')}", nj)
+            if value is not None:
+                setattr(limits, name, value)
     if args.tip_max is not None:
         limits.tip = _positive_list([args.tip_max], "--tip-max", 1)[0]
     if not (np.isfinite(args.hold) and args.hold > 0):
@@ -268,7 +289,8 @@ def cmd_optimize(args):
     _resolve_controller(args)
     result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                              objective=objective, limits=limits, cases=cases, robust=args.robust,
-                             hold=args.hold, warm_start=args.warm_start, progress=not args.json)
+                             hold=args.hold, warm_start=_warm_start(args.warm_start),
+                             progress=not args.json)
     files = write_results(result, out)
     s = result.summary
     keys = ("status", "message", "T", "N", "solve_s", "nlp_iterations", "residual_tip",
@@ -387,15 +409,19 @@ def build_parser():
     p.add_argument("--offset", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m; repeat for a robust design over "
                         "several offsets")
-    p.add_argument("--warm-start", choices=("centred",),
-                   help="first solve with the payload at its mass centre and start from that "
-                        "(use it with --offset: the offset payload rarely converges otherwise)")
+    p.add_argument("--warm-start", nargs="+", metavar="KEY=VALUE",
+                   help="first solve the problem on the model with these overrides and start "
+                        "from that solution, e.g. --warm-start payload.offset=[0,0,0] with "
+                        "--offset (an offset payload rarely converges otherwise)")
     p.add_argument("--robust", choices=("mean", "worst"), default="mean",
                    help="robust vibration term over the offsets (default mean)")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
-                   help="input bounds per joint (default 400 N m, 400 N m, 600 N)")
+                   help="input bounds, one per joint, N m or N (default: the model file's "
+                        "joints.tau_max, else 3x the static load plus the input for the "
+                        "manoeuvre's smoothstep acceleration; see flexarm.Limits.resolved)")
     p.add_argument("--rate-max", type=float, nargs="+", metavar="RATE",
-                   help="joint rate bounds (default 3 rad/s, 3 rad/s, 1.5 m/s)")
+                   help="joint rate bounds, one per joint, rad/s or m/s (default: the model "
+                        "file's joints.rate_max, else 3x the smoothstep's peak rate)")
     p.add_argument("--tip-max", type=float, metavar="M", help="bound on |u|, |v| at the tip, m")
     p.add_argument("--hold", type=float, default=1.0,
                    help="seconds simulated after T to measure the residual (default 1)")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .beams import gauss_legendre, gram_matrix
+from .beams import SlopeModes, gauss_legendre, gram_matrix
 
 __all__ = ["Energies", "build_energies"]
 
@@ -88,9 +88,10 @@ def _local_body(frame, motion, q, qd, mass, point, inertia, about_point):
 def _segment_energies(chain, q, qd, motion, link, seg):
     """Kinetic and gravity energies of one segment by Gauss-Legendre quadrature along it."""
     rho, A = link.density, link.area
-    Ix = link.second_moment
-    # section second moments in link axes: beam axes y, z carry I each, the axis none
-    S_beam = np.diag([0.0, Ix, Ix])
+    I0, I1 = link.second_moments
+    # S = int s s^T dA over the section, s = (0, y, z) in beam axes: diag(0, int y^2, int z^2)
+    # (a rectangle has two different second moments; a round section or a tube equal ones)
+    S_beam = np.diag([0.0, I0, I1])
     Ax = link.axis_matrix
     S = ca.DM(Ax @ S_beam @ Ax.T)
     length = chain.segment_length(q, link, seg)
@@ -123,33 +124,39 @@ def _segment_energies(chain, q, qd, motion, link, seg):
 def _segment_strain(q, link, seg, length):
     """Strain energy of a flexible segment from dimensionless modal matrices (no re-integration).
 
-    Bending 1/2 EI int v''^2 (EI/L^3), torsion 1/2 GJ int phi'^2 (GJ/L; the paper's eq. 26
-    misprints GJ phi^2), axial 1/2 EA int u'^2 (EA/L), Timoshenko bending 1/2 EI int psi'^2 and
+    Bending 1/2 EI int v''^2 (EI/L^3, EI of its plane), torsion 1/2 GJ int phi'^2 (GJ/L, J the
+    torsion constant; the paper's eq. 26 misprints GJ phi^2), axial 1/2 EA int u'^2 (EA/L), Timoshenko bending 1/2 EI int psi'^2 and
     shear 1/2 kappa G A int (v' - psi)^2.
     """
     E, G = link.E, link.G
-    EI, GJ, EA = E * link.second_moment, G * link.polar_moment, E * link.area
+    EIs = [E * I for I in link.second_moments]  # per bending plane
+    GJ, EA = G * link.torsion_constant, E * link.area
     kGA = link.shear_factor * G * link.area
     fields = seg.slices()
     energy = 0
+
+    def timoshenko(plane, rot_shapes, x):
+        """Bending 1/2 EI int psi'^2 and shear 1/2 kappa G A int (v' - psi)^2 of one plane."""
+        bend_shapes, bsl = fields[("bend", plane)]
+        y = q[bsl]
+        K = gram_matrix(rot_shapes, rot_shapes, 32, 1, 1)
+        Kvv = gram_matrix(bend_shapes, bend_shapes, 32, 1, 1)  # int Phi' Phi' dxi
+        Kvp = gram_matrix(bend_shapes, rot_shapes, 32, 1, 0)  # int Phi' Theta dxi
+        Kpp = gram_matrix(rot_shapes, rot_shapes, 32, 0, 0)
+        return (0.5 * EIs[plane] / length * ca.mtimes([x.T, ca.DM(K), x])
+                + 0.5 * kGA * (ca.mtimes([y.T, ca.DM(Kvv), y]) / length
+                               - 2 * ca.mtimes([y.T, ca.DM(Kvp), x])
+                               + length * ca.mtimes([x.T, ca.DM(Kpp), x])))
+
     for (kind, plane), (shapes, sl) in fields.items():
         x = q[sl]
-        if kind == "bend" and not seg.timoshenko:
+        if kind == "bend" and seg.quasi_static_shear:
+            energy += timoshenko(plane, SlopeModes(shapes.n), seg.shear_rotation(x, length, plane))
+        elif kind == "bend" and not seg.timoshenko:
             K = gram_matrix(shapes, shapes, 32, 2, 2)
-            energy += 0.5 * EI / length**3 * ca.mtimes([x.T, ca.DM(K), x])
+            energy += 0.5 * EIs[plane] / length**3 * ca.mtimes([x.T, ca.DM(K), x])
         elif kind == "rot":
-            K = gram_matrix(shapes, shapes, 32, 1, 1)
-            energy += 0.5 * EI / length * ca.mtimes([x.T, ca.DM(K), x])
-            bend_shapes, bsl = fields[("bend", plane)]
-            y = q[bsl]
-            Kvv = gram_matrix(bend_shapes, bend_shapes, 32, 1, 1)  # int Phi' Phi' dxi
-            Kvp = gram_matrix(bend_shapes, shapes, 32, 1, 0)  # int Phi' Theta dxi
-            Kpp = gram_matrix(shapes, shapes, 32, 0, 0)
-            energy += 0.5 * kGA * (
-                ca.mtimes([y.T, ca.DM(Kvv), y]) / length
-                - 2 * ca.mtimes([y.T, ca.DM(Kvp), x])
-                + length * ca.mtimes([x.T, ca.DM(Kpp), x])
-            )
+            energy += timoshenko(plane, shapes, x)
         elif kind == "torsion":
             K = gram_matrix(shapes, shapes, 32, 1, 1)
             energy += 0.5 * GJ / length * ca.mtimes([x.T, ca.DM(K), x])

@@ -223,6 +223,45 @@ class Model:
         w2 = eigh(K, M, eigvals_only=True)
         return np.sqrt(np.clip(w2, 0, None)) / (2 * math.pi)
 
+    def tip_fields(self):
+        """The tip deformations this model has, for labels, tables and figure panels.
+
+        The tip of the last flexible link (its outside part on a prismatic joint): ``u`` is the
+        deflection in its first bending plane, ``v`` in its second, ``phi`` its twist, each the
+        sum of that field's modal coordinates (modes are 1 at the tip), as in
+        :func:`flexarm.simulate.tip_deformation`. Fields without modes are left out.
+
+        Returns
+        -------
+        list of dict
+            ``key`` ("u", "v" or "phi"), ``coordinates`` (their names), ``index`` (into q),
+            ``label`` (e.g. "u1 + u2: tip deflection of link3 along x3"), ``short`` (e.g.
+            "deflection along x3"), ``unit`` ("mm" or "mrad") and ``scale`` (SI to that unit).
+        """
+        for link in reversed(self.chain.links):
+            if not link.flexible:
+                continue
+            seg = link.segments[0]
+            frame = link.index + 1
+            axes = [f"{'xyz'[int(np.argmax(np.abs(link.axis_matrix[:, k])))]}{frame}"
+                    for k in range(3)]  # link axes of the beam's x (neutral axis), y, z
+            out = []
+            for (kind, plane), (_, sl) in seg.slices().items():
+                if kind not in ("bend", "torsion"):
+                    continue
+                index = list(range(sl.start, sl.stop))
+                names = [self.coordinates[i] for i in index]
+                if kind == "bend":
+                    key, short, unit = ("u", "v")[plane], f"deflection along {axes[1 + plane]}", "mm"
+                else:
+                    key, short, unit = "phi", f"twist about {axes[0]}", "mrad"
+                what = short.replace(" ", f" of {link.name} ", 1)
+                out.append({"key": key, "coordinates": names, "index": index,
+                            "label": f"{' + '.join(names)}: tip {what}", "short": short,
+                            "unit": unit, "scale": 1e3})
+            return sorted(out, key=lambda f: ("v", "u", "phi").index(f["key"]))
+        return []
+
     @property
     def parameters(self):
         """Effective parameter values (SI units), as read from the file after overrides."""
@@ -247,10 +286,10 @@ def _effective_parameters(chain):
     for link, ls in zip(chain.links, spec["links"]):
         if link.flexible:
             out[link.name] = dict(
-                length_m=ls["length"], diameter_m=ls["diameter"], E_Pa=ls["E"], G_Pa=ls["G"],
+                length_m=ls["length"], section=link.section.describe(), E_Pa=ls["E"], G_Pa=ls["G"],
                 density_kg_m3=ls["density"], structural_damping_s=ls["structural_damping"],
                 mass_kg=ls["density"] * link.area * ls["length"], quadrature=ls["quadrature"],
-                theory=ls["theory"], rotation=ls["rotation"],
+                theory=ls["theory"], shear=ls["shear"], rotation=ls["rotation"],
                 segments=[dict(part=s.part, flexible=s.flexible, coordinates=s.coordinate_names())
                           for s in link.segments],
             )

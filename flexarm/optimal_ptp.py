@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import FlexarmError
 from .io import ensure_dir, versions, write_text_atomic
-from .optimize import Limits, Objective, optimize_ptp
+from .optimize import Limits, Objective, Trajectory, optimize_ptp
 from .ptp import build_ptp, design_lqi
 from .verify import Tolerance, verify
 
@@ -47,8 +47,10 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     :func:`flexarm.sweep`) one input history serves every case (a robust design) and each
     case is verified on its own model.
 
-    ``warm_start="centred"`` first solves the same problem with the payload at its mass
-    centre and starts from that solution (an offset payload rarely converges otherwise).
+    ``warm_start`` is an earlier :class:`~flexarm.Trajectory` of the same manoeuvre to start
+    from, or a dict of model overrides: the same problem is first solved on the model with
+    them and its solution is the start (``{"payload.offset": [0, 0, 0]}``: an offset payload
+    rarely converges from the default guess, from the centred solution it does).
 
     Returns
     -------
@@ -60,18 +62,21 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     models = [arm.with_overrides(c) for c in cases] if cases else [arm]
     ctrls = [design_lqi(m, spec) for m in models] if cases else [ctrl]
     objective = objective or Objective()
-    limits = limits or Limits()
+    limits = (limits or Limits()).resolved(arm, spec["start"], spec["target"], T)
     kw = dict(T=T, N=N, objective=objective, limits=limits, transcription=transcription,
               progress=progress)
     warm = None
-    if warm_start == "centred":
-        # solve with the payload at its mass centre first and start from that solution: the
-        # paper's offset payload converges so (21 iterations at N = 100) and not from the
-        # default guess
-        centred = arm.with_overrides({"payload.offset": [0.0, 0.0, 0.0]})
-        warm = optimize_ptp(centred, spec["start"], spec["target"], **kw)
+    if isinstance(warm_start, Trajectory):
+        warm = warm_start
+    elif isinstance(warm_start, dict):
+        # solve the same problem on the model with these overrides first and start from that
+        # solution: the paper's offset payload converges so from the centred one,
+        # {"payload.offset": [0, 0, 0]} (21 iterations at N = 100), and not from the default
+        # guess
+        warm = optimize_ptp(arm.with_overrides(warm_start), spec["start"], spec["target"], **kw)
     elif warm_start is not None:
-        raise FlexarmError(f"warm_start must be None or 'centred', not {warm_start!r}.")
+        raise FlexarmError("warm_start must be None, a dict of model overrides or a Trajectory, "
+                           f"not {type(warm_start).__name__}.")
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
                         robust=robust, warm_start=warm, **kw)
     checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
@@ -100,7 +105,8 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
         "objective": asdict(objective), "limits": asdict(limits),
-        "tolerance": asdict(tolerance or Tolerance()), "hold_s": hold, "warm_start": warm_start,
+        "tolerance": asdict(tolerance or Tolerance()), "hold_s": hold,
+        "warm_start": warm_start if not isinstance(warm_start, Trajectory) else "trajectory",
         "transcription": repr(transcription), "parameters": [m.parameters for m in models],
         "versions": versions(),
     }
@@ -164,18 +170,20 @@ def write_results(result, out):
     series = {"optimised (CVODES replay, open loop)": _history(model, v.replay, "replay"),
               "optimised + LQI tracking": _history(model, v.tracking, "tracking"),
               f"LQI step, same T = {s['T']:.3g} s": _history(model, v.lqi, "lqi")}
-    files["tip"] = str(plot_tip_histories(series, out / "tip.png", mark_time=s["T"],
+    fields = model.tip_fields()
+    files["tip"] = str(plot_tip_histories(series, out / "tip.png", mark_time=s["T"], fields=fields,
                                           title=f"{model.name}: tip deformation, optimised "
                                                 f"vs LQI step (T marked)"))
     static = tip_deformation(model, traj.target_q)
     files["residual"] = str(plot_residuals(series, static, out / "residual.png", s["T"],
-                                           title="Distance from the static equilibrium (log)"))
+                                           title="Distance from the static equilibrium (log)",
+                                           fields=fields))
     files["joints"] = str(plot_joints_and_inputs(series, out / "joints.png", mark_time=s["T"]))
     if len(result.models) > 1:
         cases = {json.dumps(c): _history(m, ver.replay, "replay")
                  for c, m, ver in zip(s["cases"], result.models, result.verifications)}
         files["tip_cases"] = str(plot_tip_histories(cases, out / "tip_cases.png",
-                                                    mark_time=s["T"],
+                                                    mark_time=s["T"], fields=fields,
                                                     title="robust design: replay of each case"))
     table = comparison_table(result)
     joints = lambda q: "(" + ", ".join(f"{v:.4g}" for v in q) + ")"  # noqa: E731

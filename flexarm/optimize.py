@@ -35,13 +35,91 @@ __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_p
 
 @dataclass
 class Limits:
-    """Bounds on the manoeuvre. ``None`` leaves a quantity free."""
+    """Bounds on the manoeuvre. ``None`` leaves a quantity free, except ``tau`` and ``rate``,
+    whose ``None`` means "the model's": the ``[joints]`` table's ``tau_max`` and ``rate_max``
+    when the model file gives them, else the defaults of :meth:`resolved`.
 
-    tau: tuple = (400.0, 400.0, 600.0)  # |tau_j| per joint (N m, N m, N)
-    rate: tuple = (3.0, 3.0, 1.5)  # |qd_j| per joint (rad/s, rad/s, m/s)
-    stroke_margin: float = 0.02  # r inside [margin, L - margin], m
-    tip: float = None  # |u|, |v| at the tip, m
-    T: tuple = (0.3, 5.0)  # bounds of a free horizon, s
+    Attributes
+    ----------
+    tau : tuple of float, optional
+        ``|tau_j|`` per joint (N m for a revolute joint, N for a prismatic one), n_j values.
+    rate : tuple of float, optional
+        ``|qd_j|`` per joint (rad/s, m/s), n_j values.
+    stroke_margin : float
+        A prismatic joint stays inside [margin, L - margin], m.
+    tip : float, optional
+        Bound on the tip deflections ``|u|``, ``|v|``, m.
+    T : tuple of float
+        Bounds of a free horizon, s.
+    """
+
+    tau: tuple = None
+    rate: tuple = None
+    stroke_margin: float = 0.02
+    tip: float = None
+    T: tuple = (0.3, 5.0)
+
+    def resolved(self, model, start, target, T=None):
+        """A copy with ``tau`` and ``rate`` filled in for ``model`` and checked.
+
+        Defaults, per joint j, when neither these limits nor the model file give them:
+
+        - ``tau_j = 3 max(|g_j(start)|, |g_j(target)|) + 2 M_jj(target) 6 |dq_j| / T^2``: three
+          times the larger static load (gravity and strain, at the static equilibria of start
+          and target) plus twice the input that gives the joint's own inertia (the rigid
+          joint-block diagonal of M, drive inertia included) the peak acceleration
+          ``6 |dq_j| / T^2`` of a smoothstep from start to target in T, floored at 1e-3 of
+          the largest joint's value (a joint that neither moves nor carries load still needs
+          an input to hold it);
+        - ``rate_j = 3 x 1.5 |dq_j| / T``: three times the smoothstep's peak rate, floored at
+          0.5 rad/s for a revolute joint and 0.25 L m/s for a prismatic one (L its stroke).
+
+        ``T`` is the horizon (the lower bound ``self.T[0]`` for a free one).
+
+        Raises
+        ------
+        OptimizationError
+            When a given ``tau`` or ``rate`` does not have one positive finite value per joint.
+        """
+        nj = model.ntau
+        names = ", ".join(model.joint_names)
+        out = Limits(**{f: getattr(self, f) for f in ("tau", "rate", "stroke_margin", "tip", "T")})
+        joints = model.chain.spec["joints"]
+        for key, file_key in (("tau", "tau_max"), ("rate", "rate_max")):
+            value = getattr(self, key)
+            if value is None and joints.get(file_key) is not None:
+                value = joints[file_key]
+            if value is None:
+                continue
+            arr = np.asarray(value, dtype=float).ravel()
+            if arr.size != nj or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+                raise OptimizationError(
+                    f"Limits.{key} must give {nj} positive numbers, one per joint ({names}), "
+                    f"got {tuple(np.asarray(value).ravel().tolist())}.")
+            setattr(out, key, tuple(arr.tolist()))
+        if out.tau is not None and out.rate is not None:
+            return out
+        horizon = float(T) if T is not None else float(self.T[0])
+        start, target = np.asarray(start, float).ravel(), np.asarray(target, float).ravel()
+        dq = np.abs(target - start)
+        if out.tau is None:
+            loads = []
+            for joints_q in (start, target):
+                q = np.zeros(model.nq)
+                q[:nj] = joints_q
+                q = model.static_equilibrium(model.check_q(q))
+                loads.append(np.abs(static_input(model, q)))
+            q = np.zeros(model.nq)
+            q[:nj] = target
+            M = np.array(model.dynamics.mass_matrix(model.check_q(q)))
+            tau = 3 * np.maximum(*loads) + 2 * np.diag(M)[:nj] * 6 * dq / horizon**2
+            out.tau = tuple(np.maximum(tau, 1e-3 * tau.max() if tau.max() > 0 else 1.0).tolist())
+        if out.rate is None:
+            floor = np.full(nj, 0.5)
+            for j, L in model.chain.prismatic:
+                floor[j] = 0.25 * L
+            out.rate = tuple(np.maximum(3 * 1.5 * dq / horizon, floor).tolist())
+        return out
 
 
 @dataclass
@@ -249,6 +327,8 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     start, target = np.asarray(start, float), np.asarray(target, float)
     if start.size != nj or target.size != nj:
         raise OptimizationError(f"start and target must give {nj} joint values.")
+    if isinstance(N, bool) or not isinstance(N, (int, np.integer)):
+        raise OptimizationError(f"N must be a whole number of intervals, got {N!r}.")
     if N < 2:
         raise OptimizationError("N must be at least 2 intervals.")
     for j, L in model.chain.prismatic:
@@ -257,6 +337,7 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                 raise OptimizationError(
                     f"the {name} {model.chain.joints[j].name} = {v:g} m is outside the stroke "
                     f"with its margin [{limits.stroke_margin:g}, {L - limits.stroke_margin:g}] m.")
+    limits = limits.resolved(model, start, target, T)
     needed = 2 * model.nq - (1 if T is None else 0)
     if nj * N < needed:
         raise OptimizationError(

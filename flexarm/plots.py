@@ -9,7 +9,8 @@ import numpy as np  # noqa: E402
 from .chain import centerline_function  # noqa: E402
 from .io import atomic_path  # noqa: E402
 
-__all__ = ["plot_arm_shapes"]
+__all__ = ["plot_arm_shapes", "plot_tip_histories", "plot_residuals",
+           "plot_joints_and_inputs", "animate_arm", "plot_sweep"]
 
 
 def _polylines(model, q):
@@ -62,7 +63,25 @@ _TIP_LABELS = {
     "v": ("in-plane v3 at the end effector", "mm", 1e3),
     "u": ("out-of-plane u3 at the end effector", "mm", 1e3),
     "phi": ("torsion phi at the end effector", "mrad", 1e3),
-}
+}  # the paper's arm's names (plot_sweep's panels)
+
+
+def _tip_panels(results, fields):
+    """The panels of a tip figure: ``fields`` as :meth:`flexarm.Model.tip_fields` gives them,
+    or, when None, every tip field that is not identically zero in some result (a field the
+    model lacks is exactly zero), labelled by its key alone."""
+    if fields is not None:
+        return [(f["key"], f["label"], f.get("unit", "mm"), f.get("scale", 1e3),
+                 f.get("short", f["key"])) for f in fields]
+    panels = []
+    first = next(iter(results.values()))
+    for key in ("v", "u", "phi"):
+        if key not in first.tip:
+            continue
+        if any(np.any(np.asarray(r.tip[key]) != 0) for r in results.values()):
+            unit = "mrad" if key == "phi" else "mm"
+            panels.append((key, f"tip {key}", unit, 1e3, f"tip {key}"))
+    return panels or [("u", "tip u (no tip deformation)", "mm", 1e3, "tip u")]
 
 
 def _mark(axes, t):
@@ -81,51 +100,113 @@ def _finish_time_plot(fig, axes, path, title, mark_time, legend_loc):
     return path
 
 
-def plot_tip_histories(results, path, title="Tip deformation", mark_time=None):
-    """Tip v, u, phi against time (the paper's Figs. 7-12), the cases overlaid on equal axes.
+def plot_tip_histories(results, path, title="Tip deformation", mark_time=None, fields=None):
+    """Tip deformations against time (the paper's Figs. 7-12), the cases overlaid on equal
+    axes, one panel per field the model has.
 
-    ``results`` maps a label to a SimulationResult (or anything with ``t`` and ``tip``);
-    ``mark_time`` draws a dotted line there (e.g. the end of a manoeuvre).
+    Parameters
+    ----------
+    results : dict
+        Legend label -> SimulationResult (or anything with ``t`` and ``tip``).
+    path : str or Path
+        The PNG to write.
+    title : str
+    mark_time : float, optional
+        Draws a dotted line there (e.g. the end of a manoeuvre).
+    fields : list of dict, optional
+        The panels and their labels, ``model.tip_fields()``; by default the non-zero fields,
+        labelled by their keys.
+
+    Returns
+    -------
+    path
     """
-    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-    for k, (field, (label, unit, scale)) in enumerate(_TIP_LABELS.items()):
-        ax = axes[k]
+    panels = _tip_panels(results, fields)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.7 * len(panels) + 0.5), sharex=True,
+                             squeeze=False)
+    axes = axes[:, 0]
+    for ax, (key, label, unit, scale, short) in zip(axes, panels):
         for i, (name, res) in enumerate(results.items()):
-            ax.plot(res.t, scale * res.tip[field], color=f"C{i}", lw=1.0, label=name)
-        ax.set_ylabel(f"{field} [{unit}]")
+            ax.plot(res.t, scale * np.asarray(res.tip[key]), color=f"C{i}", lw=1.0, label=name)
+        ax.set_ylabel(f"{short} [{unit}]")
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3)
     return _finish_time_plot(fig, axes, path, title, mark_time, "upper right")
 
 
-def plot_residuals(results, static, path, T, title="Distance from the static equilibrium"):
+def plot_residuals(results, static, path, T, title="Distance from the static equilibrium",
+                   fields=None):
     """|tip - tip at the static equilibrium| against time on a log scale, the cases overlaid:
-    the residual vibration after T that a linear plot cannot show."""
-    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-    for k, (field, (label, unit, scale)) in enumerate(_TIP_LABELS.items()):
-        ax = axes[k]
+    the residual vibration after T that a linear plot cannot show.
+
+    Parameters
+    ----------
+    results : dict
+        Legend label -> result with ``t`` and ``tip``.
+    static : dict
+        The tip deformations at the static equilibrium, by key.
+    path : str or Path
+    T : float
+        The end of the manoeuvre (marked).
+    title : str
+    fields : list of dict, optional
+        As for :func:`plot_tip_histories`.
+
+    Returns
+    -------
+    path
+    """
+    panels = _tip_panels(results, fields)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.7 * len(panels) + 0.5), sharex=True,
+                             squeeze=False)
+    axes = axes[:, 0]
+    for ax, (key, label, unit, scale, short) in zip(axes, panels):
         for i, (name, res) in enumerate(results.items()):
-            dist = np.abs(np.asarray(res.tip[field]) - static[field])
+            dist = np.abs(np.asarray(res.tip[key]) - static[key])
             ax.semilogy(res.t, np.maximum(scale * dist, 1e-12), color=f"C{i}", lw=0.8, label=name)
-        ax.set_ylabel(f"|{field} - static| [{unit}]")
+        ax.set_ylabel(f"|{key} - static| [{unit}]")
         ax.set_title(label, fontsize=9)
         ax.grid(alpha=0.3, which="both")
     return _finish_time_plot(fig, axes, path, title, T, "lower left")
 
 
-def plot_joints_and_inputs(results, path, joint_names=("theta1", "theta2", "r"), mark_time=None):
-    """Joint trajectories and inputs of each case (``mark_time`` as for the tip histories)."""
-    nj = next(iter(results.values())).tau.shape[1]
+def plot_joints_and_inputs(results, path, joint_names=None, mark_time=None, prismatic=None):
+    """Joint trajectories and inputs of each case.
+
+    Parameters
+    ----------
+    results : dict
+        Legend label -> result with ``t``, ``q``, ``tau`` and, unless the next two are given,
+        ``coordinates`` and ``metadata["prismatic"]``.
+    path : str or Path
+    joint_names : list of str, optional
+        The joints' names (default: the results' first coordinates).
+    mark_time : float, optional
+        As for :func:`plot_tip_histories`.
+    prismatic : list of str, optional
+        Names of the prismatic joints (drawn in m, their inputs in N; the others in deg, N m).
+
+    Returns
+    -------
+    path
+    """
+    first = next(iter(results.values()))
+    nj = first.tau.shape[1]
+    names = list(joint_names) if joint_names is not None else list(first.coordinates[:nj])
+    names += [f"joint {j + 1}" for j in range(len(names), nj)]
+    prismatic = set(prismatic if prismatic is not None
+                    else getattr(first, "metadata", {}).get("prismatic", []))
     fig, axes = plt.subplots(nj, 2, figsize=(10, 2.6 * nj), sharex=True, squeeze=False)
     for i, (name, res) in enumerate(results.items()):
         for j in range(nj):
-            jn = res.coordinates[j] if res.coordinates else joint_names[j]
-            is_angle = jn not in res.metadata.get("prismatic", [])
+            jn = names[j]
+            is_angle = jn not in prismatic
             scale, unit = (180 / np.pi, "deg") if is_angle else (1.0, "m")
             axes[j, 0].plot(res.t, scale * res.q[:, j], color=f"C{i}", lw=1.0, label=name)
             axes[j, 0].set_ylabel(f"{jn} [{unit}]")
             axes[j, 1].plot(res.t, res.tau[:, j], color=f"C{i}", lw=1.0, label=name)
-            axes[j, 1].set_ylabel(f"input {j + 1} [{'N m' if is_angle else 'N'}]")
+            axes[j, 1].set_ylabel(f"{'torque' if is_angle else 'force'} on {jn} "
+                                  f"[{'N m' if is_angle else 'N'}]")
     for ax in axes.ravel():
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)

@@ -19,7 +19,7 @@ from .errors import ModelFileError, OverrideError
 from .resources import bundled_files
 
 __all__ = ["resolve_model_path", "read_model_file", "read_toml", "apply_overrides",
-           "parse_value"]
+           "parse_value", "quadrature_needed", "SLENDERNESS"]
 
 _LINK = re.compile(r"^link([1-9][0-9]*)$")
 _COMPONENTS = {"x": 0, "y": 1, "z": 2}
@@ -48,6 +48,8 @@ JOINTS = {
     "theta_offset_deg": Field("list_number", False),
     "damping": Field("list_nonneg", False),
     "drive_inertia": Field("list_nonneg", False),
+    "tau_max": Field("list_positive", False),  # drive limits: N m (revolute), N (prismatic)
+    "rate_max": Field("list_positive", False),  # rad/s (revolute), m/s (prismatic)
 }
 
 RIGID_LINK = {
@@ -76,13 +78,17 @@ FLEXIBLE_LINK = {
     "type": Field("str", choices=("rigid", "flexible")),
     "axis": Field("str", choices=("x", "z")),
     "length": Field(_P),
-    "diameter": Field(_P),
+    "diameter": Field(_P, False),  # solid round, or a tube's outer diameter
+    "inner_diameter": Field(_P, False),  # a tube
+    "width": Field(_P, False),  # a rectangle: along the first bending plane's deflection
+    "height": Field(_P, False),  # a rectangle: along the second's
     "E": Field(_P),
     "G": Field(_P),
     "density": Field(_P),
     "structural_damping": Field(_NN, False, 0.0),
     "theory": Field("str", False, "euler-bernoulli", choices=("euler-bernoulli", "timoshenko")),
     "shear_factor": Field(_P, False, 0.9),
+    "shear": Field("str", False, "dynamic", choices=("dynamic", "quasi-static")),
     "rotation": Field("str", False, "small", choices=("small", "finite")),
     "inside": Field("str", False, "rigid", choices=("rigid", "flexible")),
     "shortening": Field("bool", False, True),
@@ -224,11 +230,13 @@ def _check(where, key, field, value):
             bad("a list of strings")
         if item == "choice" and not all(v in field.choices for v in value):
             bad("a list of " + " or ".join(repr(c) for c in field.choices))
-        if item in ("number", "nonneg"):
+        if item in ("number", "nonneg", "positive"):
             if not all(_is_number(v) and math.isfinite(v) for v in value):
                 bad("a list of finite numbers")
             if item == "nonneg" and any(v < 0 for v in value):
                 bad("a list of non-negative numbers")
+            if item == "positive" and any(v <= 0 for v in value):
+                bad("a list of positive numbers")
             return [float(v) for v in value]
         return list(value)
     if k == "table":
@@ -294,10 +302,23 @@ def validate(raw, where):
                 f"{where}: key 'joints.{key}' must have {n} entries (one per joint), "
                 f"got {len(joints[key])}."
             )
+    for key in ("tau_max", "rate_max"):
+        if joints[key] is not None and len(joints[key]) != n:
+            raise ModelFileError(
+                f"{where}: key 'joints.{key}' must have {n} entries (one per joint), "
+                f"got {len(joints[key])}."
+            )
     if isinstance(joints["convention"], str):
         joints["convention"] = [joints["convention"]] * n
     if len(joints["convention"]) != n:
         raise ModelFileError(f"{where}: key 'joints.convention' must have {n} entries.")
+    expected = [f"link{i}" for i in range(1, n + 1)]
+    for name in expected:
+        if name not in raw:
+            others = [k for k in raw if k not in TOP and not _LINK.match(k)]
+            hint = f" (tables found: {', '.join(others)})" if others else ""
+            raise ModelFileError(f"{where}: missing table '{name}': there must be one link table "
+                                 f"per joint, link1 to link{n}{hint}.")
     links, bodies = {}, {}
     for key, value in raw.items():
         if key in TOP:
@@ -308,10 +329,6 @@ def validate(raw, where):
             links[key] = table
         else:
             bodies[key] = table
-    expected = [f"link{i}" for i in range(1, n + 1)]
-    for name in expected:
-        if name not in links:
-            raise ModelFileError(f"{where}: missing key '{name}' (one link table per joint).")
     for name in links:
         if name not in expected:
             raise ModelFileError(f"{where}: unknown key '{name}' (there are only {n} joints).")
@@ -321,11 +338,72 @@ def validate(raw, where):
                 f"{where}: key '{name}.attach' names {body['attach']!r}, which is not a link."
             )
     for name, link in links.items():
-        if link["type"] == "flexible" and link["quadrature"] < 2:
-            raise ModelFileError(f"{where}: key '{name}.quadrature' must be at least 2.")
+        if link["type"] == "flexible":
+            _check_section(where, name, link)
+            _check_quadrature(where, name, link)
     out["links"] = [links[name] for name in expected]
     out["bodies"] = bodies
     return out
+
+
+SLENDERNESS = (1e-3, 1.0)  # accepted section size / link length
+
+
+def _check_section(where, name, link):
+    """One section: a diameter (with an inner diameter for a tube) or a width and a height,
+    each within SLENDERNESS times the link's length."""
+    round_keys = [k for k in ("diameter", "inner_diameter") if link[k] is not None]
+    rect_keys = [k for k in ("width", "height") if link[k] is not None]
+    if round_keys and rect_keys:
+        raise ModelFileError(f"{where}: link '{name}' gives both a round section "
+                             f"({', '.join(round_keys)}) and a rectangle ({', '.join(rect_keys)}); "
+                             "give one.")
+    if rect_keys and len(rect_keys) != 2:
+        missing = "height" if "width" in rect_keys else "width"
+        raise ModelFileError(f"{where}: missing key '{name}.{missing}' (a rectangle needs width "
+                             "and height).")
+    if not rect_keys and link["diameter"] is None:
+        raise ModelFileError(f"{where}: missing key '{name}.diameter' (or '{name}.width' and "
+                             f"'{name}.height' for a rectangle).")
+    lo, hi = SLENDERNESS
+    L = link["length"]
+    for key in ("diameter", "width", "height"):
+        value = link[key]
+        if value is not None and not lo * L <= value <= hi * L:
+            raise ModelFileError(
+                f"{where}: key '{name}.{key}' = {value:g} m is outside the accepted range "
+                f"[{lo * L:g}, {hi * L:g}] m ({lo:g} to {hi:g} times the length {L:g} m): a "
+                "thinner section makes the mass matrix and the static deflection ill-conditioned, "
+                "a thicker one is no beam.")
+    inner = link["inner_diameter"]
+    if inner is not None:
+        wall = (link["diameter"] - inner) / 2
+        if not lo * L / 2 <= wall:
+            raise ModelFileError(
+                f"{where}: key '{name}.inner_diameter' = {inner:g} m must be below the diameter "
+                f"{link['diameter']:g} m by at least {lo * L:g} m (the accepted range is "
+                f"(0, {link['diameter'] - lo * L:g}] m).")
+
+
+def quadrature_needed(modes):
+    """Gauss-Legendre nodes that integrate the mass matrix of ``modes`` clamped-free modes to a
+    relative 1e-6: ``2 modes + 4`` (measured for 1 to 16 bending modes, which need 5, 8, 10,
+    ..., 35 nodes; the sine shapes of torsion and axial modes need one node fewer)."""
+    return 2 * modes + 4 if modes else 0
+
+
+def _check_quadrature(where, name, link):
+    if link["quadrature"] < 2:
+        raise ModelFileError(f"{where}: key '{name}.quadrature' must be at least 2.")
+    counts = {"bending": max(link["modes"]["bending"]), "torsion": link["modes"]["torsion"],
+              "axial": link["modes"]["axial"]}
+    key, most = max(counts.items(), key=lambda kv: kv[1])
+    need = quadrature_needed(most)
+    if link["quadrature"] < need:
+        raise ModelFileError(
+            f"{where}: key '{name}.modes.{key}' = {most} needs key '{name}.quadrature' >= {need} "
+            f"(Gauss-Legendre nodes integrate n modes only with 2 n + 4), got "
+            f"{link['quadrature']}: raise {name}.quadrature or lower the modes.")
 
 
 def read_model_file(spec, overrides=None):

@@ -61,7 +61,7 @@ def main(argv=None):
             centred.trajectory.q[0]), args.T)
         print("optimising for the offset payload, from the centred solution ...", flush=True)
         offset = run_optimal_ptp(overrides={"payload.offset": OFFSET}, T=args.T, N=args.N,
-                                 warm_start="centred", progress=True)
+                                 warm_start=centred.trajectory, progress=True)
         write_results(offset, out / "offset")
         robust = None
         if args.robust:

@@ -23,7 +23,7 @@ def test_help_lists_subcommands():
 @pytest.mark.parametrize("model,q", [
     ("spherical_rrp", [0.3, 0.5, 0.4, 0.01, 0, 0, 0, 0.001, 0]),
     ("two_link_flexible", [0.1, 0.2] + [0.0] * 8),
-    ("revolute_prismatic", [0.1, 0.2] + [0.0] * 24),
+    ("revolute_prismatic", [0.1, 0.2] + [0.0] * 12),
 ])
 def test_fk_json(model, q):
     out = run("fk", "--model", model, "--q", *map(str, q), "--json")
@@ -102,15 +102,15 @@ def test_cli_optimize_json_files_and_exit_status(tmp_path):
 
 
 def test_cli_optimize_offset_from_the_centred_solution(tmp_path):
-    """--warm-start centred solves the centred problem first and starts the offset one from
-    it; the summary says so and the run completes with the JSON contract."""
+    """--warm-start payload.offset=[0,0,0] solves the centred problem first and starts the
+    offset one from it; the summary says so and the run completes with the JSON contract."""
     out = run("optimize", *SMALL, "--T", "1.0", "--N", "8", "--offset", "0", "-0.05", "0",
-              "--warm-start", "centred", "--out", str(tmp_path), "--json")
+              "--warm-start", "payload.offset=[0,0,0]", "--out", str(tmp_path), "--json")
     assert "Traceback" not in out.stderr
     data = json.loads(out.stdout)
     assert data["nlp_iterations"] > 0 and data["status"] in ("ok", "failed")
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["warm_start"] == "centred"
+    assert summary["warm_start"] == {"payload.offset": [0, 0, 0]}
     assert summary["overrides"]["payload.offset"] == [0.0, -0.05, 0.0]
 
 

@@ -382,7 +382,7 @@ def test_offset_payload_twists_and_bends_by_the_hand_calculation():
     Tolerances: 1e-4 relative (the static state is nonlinear only at second order, 1e-6).
     """
     r, y4, mp, me = 0.5, 0.05, 0.213, 0.127
-    base = {"link3.modes.torsion": 3, "link3.modes.bending": 8}
+    base = {"link3.modes.torsion": 3, "link3.modes.bending": 8, "link3.quadrature": 20}
     q = np.zeros(3 + 16 + 3)
     q[2] = r
     Gmod, Emod, Dd, rho, g = 26e9, 69e9, 0.0127, 2700.0, 9.81

@@ -121,7 +121,7 @@ def test_inside_and_outside_portions_of_case_II_join_at_the_joint():
 
 
 def test_timoshenko_slope_is_independent_of_the_deflection():
-    model = load_model("revolute_prismatic")
+    model = load_model("revolute_prismatic", {"link1.shear": "dynamic", "link2.shear": "dynamic"})
     q = np.zeros(model.nq)
     q[1] = 0.2
     q[model.coordinates.index("psiy1_1")] = 0.02  # a pure shear-free section rotation at link 1

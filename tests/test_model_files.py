@@ -77,7 +77,7 @@ def test_required_override_keys_exist():
         "gravity": 9.0, "payload.mass": 0.2, "payload.offset": [0.01, 0, 0],
         "payload.inertia": [1e-4, 2e-4, 3e-4], "link3.E": 70e9, "link3.G": 27e9,
         "link3.density": 2800.0, "link3.structural_damping": 0.0, "link3.modes.bending": 3,
-        "link3.modes.torsion": 1, "joints.damping": [0, 0, 0], "joints.drive_inertia": [1, 1, 1],
+        "link3.modes.torsion": 1, "link3.quadrature": 10, "joints.damping": [0, 0, 0], "joints.drive_inertia": [1, 1, 1],
     }
     model = load_model("spherical_rrp", values)
     assert model.nq == 3 + 2 * 3 + 1
