@@ -4,6 +4,7 @@ The public API: :func:`load_model` builds a :class:`Model` from a TOML descripti
 model's equations of motion come from CasADi automatic differentiation of its energies.
 """
 
+from .check import check
 from .errors import FlexarmError, ModelFileError, OverrideError, StateError
 from .linearize import linearize
 from .lqi import LQIController, load_controller, lqi
@@ -22,6 +23,7 @@ __all__ = [
     "Trajectory",
     "SimulationResult",
     "cases_from_csv",
+    "check",
     "grid_cases",
     "linearize",
     "load_controller",

@@ -311,6 +311,17 @@ CONTROLLER_HELP = ("controller TOML path or bundled name (default: the bundled c
                    "whose 'model' key names the model; flexarm list shows them)")
 
 
+def cmd_check(args):
+    from .check import check
+
+    report = check(args.model_file or args.model, _overrides(args))
+    if args.json:
+        _print_json(report.to_dict())
+    else:
+        print(report.text())
+    return 0 if report.passed else 1
+
+
 def cmd_list(args):
     from .resources import describe_bundled
 
@@ -336,6 +347,14 @@ def build_parser():
     )
     parser.add_argument("--version", action="version", version=f"flexarm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser("check", help="vet a model file: mass matrix, energy, rigid limit, modes, "
+                                     "quadrature, static deflection, integrator advice")
+    p.add_argument("model_file", nargs="?", metavar="MODEL",
+                   help="model TOML path or bundled model name (or --model)")
+    _add_model_args(p)
+    p.add_argument("--json", action="store_true",
+                   help='print {"checks": [{name, passed, value, limit, detail}, ...]}')
+    p.set_defaults(func=cmd_check)
     p = sub.add_parser("list", help="the bundled models and controller files, with descriptions")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_list)
