@@ -20,7 +20,7 @@ import numpy as np
 
 from . import transforms as tf
 from .beams import BendingModes, SineModes, SlopeModes, gram_matrix, shortening_matrices
-from .errors import ModelFileError
+from .errors import ModelFileError, QueryError
 
 __all__ = ["Parameters", "Joint", "Segment", "Section", "Link", "Body", "Chain",
            "rectangle_torsion_constant"]
@@ -573,9 +573,9 @@ class Chain:
         link = self.links[link_index]
         segs = {s.part: s for s in link.segments} if link.flexible else {}
         if not segs:
-            raise ValueError(f"{link.name} is rigid: it has no stations.")
+            raise QueryError(f"{link.name} is rigid: it has no stations.")
         if part not in segs:
-            raise ValueError(f"{link.name} has no {part!r} part (it has {', '.join(segs)}).")
+            raise QueryError(f"{link.name} has no {part!r} part (it has {', '.join(segs)}).")
         T = self.segment_frame(q, base, link, segs[part], float(xi))
         return ca.Function("station", [q], [self.numeric(T)], ["q"], ["T"])
 

@@ -5,7 +5,8 @@ naming the problem, so the command line can print it as it is and exit with stat
 """
 
 __all__ = ["FlexarmError", "ModelFileError", "OverrideError", "StateError", "ControllerError",
-           "SimulationError", "SweepError", "OptimizationError", "OutputError"]
+           "SimulationError", "SweepError", "OptimizationError", "OutputError",
+           "QueryError"]
 
 
 class FlexarmError(ValueError):
@@ -42,3 +43,8 @@ class OptimizationError(FlexarmError):
 
 class OutputError(FlexarmError):
     """An output folder or file cannot be written."""
+
+
+class QueryError(FlexarmError):
+    """A question to a model names what it does not have: a frame, a link, a link part or a
+    station outside [0, 1]."""

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.linalg import eigh
 
 from .chain import Chain
-from .errors import StateError
+from .errors import QueryError, StateError
 from .lagrange import Dynamics, derive
 from .spec import read_model_file
 
@@ -154,7 +154,7 @@ class Model:
         """4x4 homogeneous matrix in {0} of a named frame ("0".."N", "Ne", "N+1", "tip")."""
         f = self.chain.frames_function
         if name not in f.name_out():
-            raise ValueError(f"no frame named {name!r}; frames are {', '.join(f.name_out())}.")
+            raise QueryError(f"no frame named {name!r}; frames are {', '.join(f.name_out())}.")
         return np.array(f(q=self.check_q(q))[name])
 
     def station(self, q, link, xi=1.0, part="outside", point=None):
@@ -162,19 +162,32 @@ class Model:
         segment (``part``: "whole" for a revolute link, "outside" or "inside" for a prismatic
         one); with ``point=(y, z)`` (beam section axes) the position of that cross-section
         point instead (eq. 8)."""
-        index = link - 1 if isinstance(link, int) else int(str(link).removeprefix("link")) - 1
+        names = [lk.name for lk in self.chain.links]
+        try:
+            index = link - 1 if isinstance(link, int) else int(str(link).removeprefix("link")) - 1
+        except ValueError:
+            index = -1
         if not 0 <= index < len(self.chain.links):
-            raise ValueError(f"no link {link!r} in {self.name}.")
+            raise QueryError(f"no link {link!r} in {self.name}; its links are 1 to {len(names)} "
+                             f"({', '.join(names)}).")
         lk = self.chain.links[index]
         if not lk.flexible:
-            raise ValueError(f"{lk.name} is rigid: it has no stations.")
+            raise QueryError(f"{lk.name} is rigid: it has no stations.")
         part = "whole" if not lk.prismatic and part == "outside" else part
-        if not 0.0 <= float(xi) <= 1.0:
-            raise ValueError(f"the station xi must lie in [0, 1], got {xi}.")
-        key = ("station", index, part, float(xi))
+        parts = [s.part for s in lk.segments]
+        if part not in parts:
+            raise QueryError(f"{lk.name} has no {part!r} part (it has {', '.join(parts)}).")
+        try:
+            xi_value = float(xi)
+        except (TypeError, ValueError):
+            xi_value = math.nan
+        if not 0.0 <= xi_value <= 1.0:
+            raise QueryError(f"the station xi must lie in [0, 1] (0 at the clamped end, 1 at the "
+                             f"free end), got {xi}.")
+        key = ("station", index, part, xi_value)
         cache = self.chain.__dict__.setdefault("_stations", {})
         if key not in cache:
-            cache[key] = self.chain.station_function(index, part, float(xi))
+            cache[key] = self.chain.station_function(index, part, xi_value)
         T = np.array(cache[key](self.check_q(q)))
         if point is None:
             return T

@@ -1,0 +1,195 @@
+"""Every command on every bundled model, drive limits sized by the arm, labels from the model.
+
+The runs are short (few modes via --set, short horizons): they check that nothing assumes
+the paper's arm (three joints, a payload, a torsion field), not the physics, which the other
+files test against oracles.
+"""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from flexarm import Limits, load_model
+from flexarm.cli import main
+from flexarm.resources import bundled_files, describe_bundled
+from flexarm.simulate import tip_deformation
+
+MODELS = sorted(bundled_files("models"))
+
+
+def few_modes(name):
+    """--set options giving every flexible link one mode per field it has."""
+    model = load_model(name)
+    out = []
+    for link, spec in zip(model.chain.links, model.chain.spec["links"]):
+        if not link.flexible:
+            continue
+        bending = [min(b, 1) for b in spec["modes"]["bending"]]
+        out += ["--set", f"{link.name}.modes.bending=[{bending[0]},{bending[1]}]"]
+        if spec["modes"]["torsion"]:
+            out += ["--set", f"{link.name}.modes.torsion=1"]
+    return out
+
+
+def run(capsys, *args):
+    code = main(list(args))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_the_bundled_models_include_the_new_arms():
+    assert {"spherical_rrp", "two_link_flexible", "revolute_prismatic", "planar_rp",
+            "three_r_forearm"} <= set(MODELS)
+
+
+def test_every_bundled_model_has_a_controller_file_naming_it():
+    """The --controller default: the bundled controller file whose 'model' key names it."""
+    for_model = {model for _, _, model in describe_bundled("controllers")}
+    assert set(MODELS) <= for_model
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_fk_modes_and_demo_on_every_model(name, capsys, tmp_path):
+    code, out, err = run(capsys, "fk", "--model", name, "--json")
+    assert code == 0, err
+    assert np.array(json.loads(out)["tip"]).shape == (4, 4)
+    code, out, err = run(capsys, "modes", "--model", name, "--json")
+    assert code == 0, err
+    f = json.loads(out)["frequencies_hz"]
+    assert len(f) == len(load_model(name).flexible_index) and all(x > 0 for x in f)
+    code, out, err = run(capsys, "demo", "--model", name, "--out", str(tmp_path))
+    assert code == 0, err
+    assert (tmp_path / f"{name}_shapes.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def png_height(path):
+    data = path.read_bytes()
+    return struct.unpack(">I", data[20:24])[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MODELS)
+def test_ptp_and_sweep_on_every_model(name, capsys, tmp_path):
+    """ptp with the model's own controller file (the default), 0.2 s, one mode per field;
+    its tip figure has one panel per tip field the model has (the PNG's height grows by 2.7
+    inches = 297 px per panel at 110 dpi); a two-case sweep over gravity."""
+    code, out, err = run(capsys, "ptp", "--model", name, *few_modes(name), "--tf", "0.2",
+                         "--no-animation", "--json", "--out", str(tmp_path / "ptp"))
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["status"] == "ok"
+    model = load_model(name)
+    assert list(data["final_q"])[: model.ntau] == model.joint_names
+    panels = len(model.tip_fields())
+    height = png_height(tmp_path / "ptp" / "tip.png")
+    assert height == pytest.approx(110 * (2.7 * panels + 0.5), abs=2)
+    code, out, err = run(capsys, "sweep", "--model", name, *few_modes(name), "--grid",
+                         "gravity=[9.81,9.0]", "--tf", "0.1", "--workers", "1", "--json",
+                         "--out", str(tmp_path / "sweep"))
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["cases"] == 2 and data["failed"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MODELS)
+def test_optimize_on_every_model(name, capsys, tmp_path):
+    """optimize with default limits (sized by the joint count) on a short horizon: it must
+    run to a verdict (exit 0 or 1) with the JSON contract, never a dimension error."""
+    model = load_model(name)
+    small = load_model(name, dict((k, json.loads(v)) for k, v in
+                                  (item.split("=") for item in few_modes(name)[1::2])))
+    N = max(10, int(np.ceil(2 * small.nq / small.ntau)) + 2)  # enough to reach rest
+    code, out, err = run(capsys, "optimize", "--model", name, *few_modes(name), "--T", "0.6",
+                         "--N", str(N), "--hold", "0.2", "--json", "--out", str(tmp_path))
+    assert code in (0, 1), err
+    data = json.loads(out)
+    assert len(data["peak_tau"]) == model.ntau and data["N"] == N
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert len(summary["limits"]["tau"]) == model.ntau
+    for figure in ("tip.png", "residual.png", "joints.png"):
+        assert (tmp_path / figure).read_bytes()[:4] == b"\x89PNG"
+
+
+# ------------------------------------------------------------------ limits
+def test_limits_come_from_the_model_file_when_it_gives_them():
+    arm = load_model("spherical_rrp")
+    limits = Limits().resolved(arm, [0, 0, 0.2], [1.5, 1.0, 0.6], 1.5)
+    assert limits.tau == (400.0, 400.0, 600.0) and limits.rate == (3.0, 3.0, 1.5)
+    given = Limits(tau=(1.0, 2.0, 3.0)).resolved(arm, [0, 0, 0.2], [1.5, 1.0, 0.6], 1.5)
+    assert given.tau == (1.0, 2.0, 3.0) and given.rate == (3.0, 3.0, 1.5)
+
+
+def test_default_limits_follow_the_stated_rule_on_the_3r_arm():
+    """three_r_forearm gives no limits. Its shoulder holds, at the start (arm horizontal),
+    the upper arm (3 kg at 0.2 m), the forearm tube (rho A L at 0.4 + L/2) and the 0.5-kg tool
+    at 0.9 m: tau_2 = 3 x that load + 2 M_22 6 |dq_2| / T^2 (the sag moves the load by < 1e-3,
+    the tolerance). The waist carries no gravity load: only the inertia term. Rates: 3 x the
+    smoothstep's peak 1.5 |dq| / T, at least 0.5 rad/s."""
+    arm = load_model("three_r_forearm")
+    start, target, T = np.zeros(3), np.radians([60.0, 30.0, -45.0]), 2.0
+    limits = Limits().resolved(arm, start, target, T)
+    g, D, d = 9.81, 0.025, 0.02
+    m3 = 2700.0 * np.pi * (D**2 - d**2) / 4 * 0.5
+    load = g * (3.0 * 0.2 + m3 * 0.65 + 0.5 * 0.9)
+    q = np.zeros(arm.nq)
+    q[:3] = target
+    M = np.array(arm.dynamics.mass_matrix(q))
+    expected = 3 * load + 2 * M[1, 1] * 6 * abs(target[1]) / T**2
+    assert len(limits.tau) == 3 and limits.tau[1] == pytest.approx(expected, rel=1e-3)
+    assert limits.tau[0] == pytest.approx(2 * M[0, 0] * 6 * abs(target[0]) / T**2, rel=1e-6)
+    np.testing.assert_allclose(limits.rate, np.maximum(4.5 * np.abs(target - start) / T, 0.5))
+
+
+def test_limits_of_the_wrong_length_and_a_non_integer_N_are_one_sentence():
+    from flexarm.errors import OptimizationError
+    from flexarm.optimize import optimize_ptp
+
+    arm = load_model("spherical_rrp", {"link3.modes.bending": 0, "link3.modes.torsion": 0})
+    with pytest.raises(OptimizationError, match=r"Limits.tau must give 3 positive numbers, one "
+                                                r"per joint \(theta1, theta2, r\), got \(1, 2\)"):
+        optimize_ptp(arm, [0, 0, 0.2], [1, 1, 0.5], T=1.0, N=10, limits=Limits(tau=(1, 2)))
+    with pytest.raises(OptimizationError, match="N must be a whole number of intervals, got 2.5"):
+        optimize_ptp(arm, [0, 0, 0.2], [1, 1, 0.5], T=1.0, N=2.5)
+
+
+def test_cli_tau_max_takes_one_value_per_joint(capsys, tmp_path):
+    code, _, err = run(capsys, "optimize", "--model", "planar_rp", "--tau-max", "1", "2", "3",
+                       "--out", str(tmp_path))
+    assert code == 2 and "--tau-max needs 2 positive numbers" in err
+
+
+# ------------------------------------------------------------------ labels
+@pytest.mark.parametrize("name", MODELS)
+def test_tip_fields_are_the_sums_simulate_reports(name):
+    """Model.tip_fields names the coordinates whose sums are simulate's tip u, v, phi: a
+    configuration with a distinct value per coordinate gives the same sums both ways, and a
+    field the model lacks is not listed."""
+    model = load_model(name)
+    q = np.arange(1.0, model.nq + 1)
+    tip = tip_deformation(model, q)
+    fields = model.tip_fields()
+    assert {f["key"] for f in fields} == {k for k, v in tip.items() if v != 0}
+    for f in fields:
+        assert tip[f["key"]] == pytest.approx(q[f["index"]].sum())
+        assert all(c in f["label"] for c in f["coordinates"])
+
+
+def test_two_link_arm_has_no_torsion_panel_and_says_where_it_bends():
+    fields = load_model("two_link_flexible").tip_fields()
+    assert [f["key"] for f in fields] == ["v", "u"]
+    assert fields[0]["label"] == "w2_1 + w2_2: tip deflection of link2 along z2"
+    assert fields[1]["short"] == "deflection along y2"
+
+
+def test_no_model_name_special_cases_in_the_library():
+    """The issue: no ``if model.name == ...`` anywhere."""
+    import pathlib
+
+    import flexarm
+
+    root = pathlib.Path(flexarm.__file__).parent
+    for path in root.glob("*.py"):
+        assert "model.name ==" not in path.read_text(), path
