@@ -1,0 +1,36 @@
+"""Every Python snippet of the README runs as written, in order, in one namespace (the later
+ones use the names the earlier ones define, as a reader would)."""
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def python_blocks():
+    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_the_readme_keeps_its_two_commands():
+    text = README.read_text()
+    assert "python3 run.py main" in text and "python3 run.py test" in text
+    assert len(python_blocks()) >= 3
+
+
+@pytest.mark.slow
+def test_every_python_block_of_the_readme_runs(tmp_path):
+    """Runs in a scratch folder (the snippets write files); the optimisation snippet solves
+    the paper's PTP at N = 100 twice (centred, then robust from it): a minute or two."""
+    namespace = {"__name__": "readme"}
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        for k, block in enumerate(python_blocks()):
+            exec(compile(block, f"README.md python block {k + 1}", "exec"), namespace)
+    finally:
+        os.chdir(cwd)
+    assert namespace["check"].status in ("ok", "failed")
+    assert namespace["robust"].iterations > 0
