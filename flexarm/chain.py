@@ -257,12 +257,14 @@ class Section:
 
     @property
     def area(self):
+        """Area, m^2."""
         if self.shape == "rectangle":
             return self.width * self.height
         return np.pi * (self.diameter**2 - self.inner_diameter**2) / 4
 
     @property
     def second_moments(self):
+        """(I0, I1) = (int y^2 dA, int z^2 dA) in beam axes, m^4."""
         if self.shape == "rectangle":
             return (self.height * self.width**3 / 12, self.width * self.height**3 / 12)
         i = np.pi * (self.diameter**4 - self.inner_diameter**4) / 64
@@ -270,6 +272,7 @@ class Section:
 
     @property
     def torsion_constant(self):
+        """Saint-Venant torsion constant J, m^4 (J = I0 + I1 for round sections and tubes)."""
         if self.shape == "rectangle":
             return rectangle_torsion_constant(self.width, self.height)
         return np.pi * (self.diameter**4 - self.inner_diameter**4) / 32

@@ -46,8 +46,20 @@ def plot_arm_shapes(model, q, path, title=None):
         lw = 5.0 if not model.chain.links[k].flexible else 2.5
         ax.plot(*rigid_lines[name], "k--", lw=1.0, label="rigid (modal coordinates zero)" if k == 0 else None)
         ax.plot(*pts, f"C{k}-", lw=lw, alpha=0.85, label=name)
-    tip = model.frame(q, "tip")
-    ax.scatter(*tip[:3, 3], color="C3", s=30, label="tip frame")
+    frames = model.frames(q)
+    for k, body in enumerate(model.chain.bodies):  # the bodies, named as in the model file
+        link = model.chain.links[body.link]
+        if body.at == "tip":
+            T = frames[f"{body.link + 1}e"]
+        elif link.flexible and len(link.segments) > 1 and link.segments[1].flexible:
+            T = model.station(q, body.link + 1, 1.0, part="inside")
+        else:
+            T = frames[str(body.link + 1)].copy()
+            T = T @ np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, q[body.link] - link.length],
+                              [0, 0, 0, 1.0]])
+        offset = np.array(model.parameters[body.name]["offset_m"])
+        ax.scatter(*(T[:3, :3] @ offset + T[:3, 3]), marker="o", s=40, color=f"C{(k + 5) % 10}",
+                   label=f"{body.name} ({model.parameters[body.name]['mass_kg']:g} kg)")
     _cube_axes(ax, np.hstack(list(flex_lines.values()) + list(rigid_lines.values())))
     ax.set_title(title or f"{model.name}: flexible and rigid shapes")
     ax.legend(loc="upper left", fontsize=8)
