@@ -146,13 +146,13 @@ def read_toml(path, error=ModelFileError):
 def resolve_model_path(spec):
     """Path of a model given as a TOML path or as the name of a bundled model."""
     path = Path(spec)
+    bundled = bundled_files("models")
+    if str(spec) in bundled and not path.is_file():
+        return bundled[str(spec)]  # a bare name; a folder of that name (results) does not shadow it
     if path.suffix == ".toml" or path.exists():
         if not path.exists():  # a folder or an unreadable file: read_toml says which
             raise ModelFileError(f"model file {spec} does not exist.")
         return path
-    bundled = bundled_files("models")
-    if str(spec) in bundled:
-        return bundled[str(spec)]
     names = ", ".join(bundled) or "(none: the bundled models are missing from this install)"
     raise ModelFileError(f"no model named {spec!r}: give a TOML path or one of {names}.")
 
