@@ -246,7 +246,8 @@ def _check_rigid_limit(model, rng):
 
 
 def _lowest(model, q):
-    f = model.natural_frequencies(np.concatenate([q[: model.ntau], np.zeros(model.nq - model.ntau)]))
+    f = model.natural_frequencies(np.concatenate([q[: model.ntau],
+                                                  np.zeros(model.nq - model.ntau)]))
     return float(f[0]) if f.size else None
 
 
@@ -381,8 +382,9 @@ def _check_quadrature(model, rng):
         M, Mf = (np.array(m.dynamics.mass_matrix(q)) for m in (model, fine))
         worst = max(worst, np.max(np.abs(M - Mf)) / np.max(np.abs(Mf)))
     limit = 1e-6
-    keys = ", ".join(f"{k} (now {model.chain.spec['links'][int(k[4:].split('.')[0]) - 1]['quadrature']})"
-                     for k in fine_over)
+    links = model.chain.spec["links"]
+    keys = ", ".join(f"{link.name}.quadrature (now {links[link.index]['quadrature']})"
+                     for link in _flexible_links(model))
     detail = "largest relative difference of M from one with many more Gauss nodes"
     if worst >= limit:
         detail += f": raise {keys}"

@@ -170,8 +170,8 @@ def cmd_ptp(args):
         for k in ("peak_tip", "final_tip", "rms_tip"):
             v = summary[k]
             print(f"  {k}: " + ", ".join(
-                f"{f['key']} ({f['short']}) = {v[f['key']]:.4e} {'rad' if f['key'] == 'phi' else 'm'}"
-                for f in fields))
+                f"{f['key']} ({f['short']}) = {v[f['key']]:.4e} "
+                f"{'rad' if f['key'] == 'phi' else 'm'}" for f in fields))
     return 0 if res.status == "ok" else 1
 
 

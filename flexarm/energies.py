@@ -125,8 +125,8 @@ def _segment_strain(q, link, seg, length):
     """Strain energy of a flexible segment from dimensionless modal matrices (no re-integration).
 
     Bending 1/2 EI int v''^2 (EI/L^3, EI of its plane), torsion 1/2 GJ int phi'^2 (GJ/L, J the
-    torsion constant; the paper's eq. 26 misprints GJ phi^2), axial 1/2 EA int u'^2 (EA/L), Timoshenko bending 1/2 EI int psi'^2 and
-    shear 1/2 kappa G A int (v' - psi)^2.
+    torsion constant; the paper's eq. 26 misprints GJ phi^2), axial 1/2 EA int u'^2 (EA/L),
+    Timoshenko bending 1/2 EI int psi'^2 and shear 1/2 kappa G A int (v' - psi)^2.
     """
     E, G = link.E, link.G
     EIs = [E * I for I in link.second_moments]  # per bending plane

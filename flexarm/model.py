@@ -265,7 +265,8 @@ class Model:
                 index = list(range(sl.start, sl.stop))
                 names = [self.coordinates[i] for i in index]
                 if kind == "bend":
-                    key, short, unit = ("u", "v")[plane], f"deflection along {axes[1 + plane]}", "mm"
+                    key, unit = ("u", "v")[plane], "mm"
+                    short = f"deflection along {axes[1 + plane]}"
                 else:
                     key, short, unit = "phi", f"twist about {axes[0]}", "mrad"
                 what = short.replace(" ", f" of {link.name} ", 1)

@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def test_bundled_files_are_the_source_folders():
     """models/ and controllers/ stay the source; the install maps them into the package."""
-    assert sorted(bundled_files("models")) == sorted(p.stem for p in (ROOT / "models").glob("*.toml"))
+    assert sorted(bundled_files("models")) == sorted(
+        p.stem for p in (ROOT / "models").glob("*.toml"))
     assert sorted(bundled_files("controllers")) == sorted(
         p.stem for p in (ROOT / "controllers").glob("*.toml"))
     assert bundled_dir("models").is_dir()
@@ -59,3 +60,11 @@ def test_the_wheel_carries_the_models_and_controllers(tmp_path):
     meta = next(n for n in names if n.endswith("METADATA"))
     text = zipfile.ZipFile(wheel).read(meta).decode()
     assert "License-Expression: MIT" in text
+
+
+def test_a_folder_named_like_a_bundled_model_does_not_shadow_it(tmp_path, monkeypatch):
+    """`flexarm ptp --out planar_rp` leaves a folder planar_rp/ in the working directory; the
+    next `--model planar_rp` still means the bundled model."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "planar_rp").mkdir()
+    assert flexarm.load_model("planar_rp").name == "planar_rp"
