@@ -13,12 +13,14 @@ The public API, by stage (user code never needs a submodule):
 - errors: :class:`FlexarmError` and its subclasses.
 """
 
+from .check import check
 from .compare import compare
 from .controller_files import controller_from_spec, load_controller
 from .controllers import (CallableController, Controller, LQGController, LQIController,
                           LQRController, PDController, lqg, lqi, lqr, pd, tracking)
 from .errors import (ControllerError, FlexarmError, ModelFileError, OptimizationError,
-                     OutputError, OverrideError, SimulationError, StateError, SweepError)
+                     OutputError, OverrideError, QueryError, SimulationError, StateError,
+                     SweepError)
 from .linearize import linearize
 from .model import Model, load_model
 from .mpc import MPCController, mpc
@@ -37,7 +39,8 @@ __all__ = [
     "Objective",
     "OptimizationError", "OutputError", "Outputs", "OverrideError", "PDController",
     "Reference", "SimulationError", "SimulationResult", "StateError", "SweepError",
-    "Trajectory", "__version__", "cases_from_csv", "compare", "controller_from_spec",
+    "QueryError", "Trajectory", "__version__", "cases_from_csv", "check", "compare",
+    "controller_from_spec",
     "grid_cases", "linearize", "load_controller", "load_model", "lqg", "lqi", "lqr", "mpc",
     "optimize_ptp", "pd", "run_ptp", "shaped", "simulate", "smooth_ptp", "step", "sweep",
     "tracking", "trajectory_reference",

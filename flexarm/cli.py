@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from .errors import FlexarmError
 from .spec import parse_value
 
@@ -32,11 +33,19 @@ def _add_model_args(p):
 
 
 def _overrides(args):
+    return _key_values(args.overrides, "--set")
+
+
+def _warm_start(items):
+    return None if items is None else _key_values(items, "--warm-start")
+
+
+def _key_values(items, option):
     out = {}
-    for item in args.overrides:
+    for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise FlexarmError(f"--set takes KEY=VALUE, got {item!r}.")
+            raise FlexarmError(f"{option} takes KEY=VALUE, got {item!r}.")
         out[key.strip()] = parse_value(value.strip())
     return out
 
@@ -45,6 +54,19 @@ def _load(args):
     from .model import load_model
 
     return load_model(args.model, _overrides(args))
+
+
+def _resolve_controller(args):
+    """``--controller`` as given, or the bundled controller file whose ``model`` key names the
+    chosen model (its file's ``name``)."""
+    if args.controller is not None:
+        return args.controller
+    from .resources import controller_for
+    from .spec import read_model_file
+
+    _, clean, _ = read_model_file(args.model, _overrides(args))
+    args.controller = controller_for(clean["name"])
+    return args.controller
 
 
 def _default_q(model):
@@ -103,9 +125,13 @@ def cmd_demo(args):
 
     model = _load(args)
     q = _default_q(model)
-    q[: model.ntau] = [0.6, 0.5, 0.5][: model.ntau] if model.name == "spherical_rrp" else q[: model.ntau]
-    if model.flexible_index:
-        q[model.flexible_index[0]] = 0.05  # a visible first-mode deflection
+    for j, joint in enumerate(model.chain.joints):
+        if joint.type == "revolute":
+            q[j] = 0.5  # rad: a pose off the zero configuration, every joint turned
+    for link in model.chain.links:  # a visible first-mode deflection of each flexible link
+        for seg in link.segments[:1]:
+            if seg.n:
+                q[seg.offset] = 0.1 * link.length
     out = Path(args.out)
     path = plot_arm_shapes(model, q, out / f"{model.name}_shapes.png")
     print(f"wrote {path}")
@@ -130,11 +156,14 @@ def cmd_ptp(args):
     if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
         raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
     out = ensure_dir(args.out)
+    _resolve_controller(args)
     model, ctrl, res = run_ptp(args.model, args.controller, overrides, args.tf, args.integrator)
     res.save(out / "ptp.npz", csv_too=args.csv)
-    label = "offset payload" if any(model.parameters.get("payload", {}).get("offset_m", [0])) \
-        else "payload at its mass centre"
-    plot_tip_histories({label: res}, out / "tip.png", title=f"{model.name}: tip deformation")
+    label = model.name + ("" if not model.overrides else " with " + ", ".join(
+        f"{k} = {v}" for k, v in model.overrides.items()))
+    fields = model.tip_fields()
+    plot_tip_histories({label: res}, out / "tip.png", fields=fields,
+                       title=f"{model.name}: tip deformation ({Path(str(args.controller)).stem})")
     plot_joints_and_inputs({label: res}, out / "joints.png")
     if not args.no_animation:
         animate_arm(model, res, out / "arm.gif")
@@ -151,7 +180,9 @@ def cmd_ptp(args):
               f"({res.stats['nsteps']} steps); results in {out}")
         for k in ("peak_tip", "final_tip", "rms_tip"):
             v = summary[k]
-            print(f"  {k}: u = {v['u']:.4e} m, v = {v['v']:.4e} m, phi = {v['phi']:.4e} rad")
+            print(f"  {k}: " + ", ".join(
+                f"{f['key']} ({f['short']}) = {v[f['key']]:.4e} "
+                f"{'rad' if f['key'] == 'phi' else 'm'}" for f in fields))
     return 0 if res.status == "ok" else 1
 
 
@@ -210,6 +241,7 @@ def cmd_sweep(args):
         if v is not None and not (np.isfinite(v) and v > 0):
             raise FlexarmError(f"--{name} must be a positive number of seconds, got {v}.")
     executor = "dask" if (args.dask_scheduler or args.dask_local) else "process"
+    _resolve_controller(args)
     rows = sweep(args.model, args.controller, cases, args.out, workers=args.workers,
                  executor=executor, scheduler=args.dask_scheduler, dask_local=args.dask_local,
                  tf=args.tf, dt=args.dt, integrator=args.integrator, progress=not args.json,
@@ -295,21 +327,28 @@ def cmd_optimize(args):
     if T is None and objective.time == 0:
         raise FlexarmError("a free horizon (--T free) needs a time weight, e.g. --objective time=1.")
     limits = Limits()
-    for name, key in (("tau", "tau_max"), ("rate", "rate_max")):
-        value = _positive_list(getattr(args, key), f"--{key.replace('_', '-')}", len(limits.tau))
-        if value is not None:
-            setattr(limits, name, value)
+    if args.tau_max is not None or args.rate_max is not None:
+        from .spec import read_model_file
+
+        _, clean, _ = read_model_file(args.model, overrides)
+        nj = len(clean["joints"]["names"])
+        for name, key in (("tau", "tau_max"), ("rate", "rate_max")):
+            value = _positive_list(getattr(args, key), f"--{key.replace('_', '-')}", nj)
+            if value is not None:
+                setattr(limits, name, value)
     if args.tip_max is not None:
         limits.tip = _positive_list([args.tip_max], "--tip-max", 1)[0]
     if not (np.isfinite(args.hold) and args.hold > 0):
         raise FlexarmError(f"--hold must be a positive number of seconds, got {args.hold}.")
     out = ensure_dir(args.out)  # before the long solve: an unwritable folder fails now
+    _resolve_controller(args)
     with RunLock(out, "optimisation").acquire(wait=args.wait):
         remove_stale_temporaries(out)  # the lock holder's to remove: no other run writes here
         result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                                  objective=objective, limits=limits, cases=cases,
                                  robust=args.robust, hold=args.hold,
-                                 warm_start=args.warm_start, progress=not args.json, out=out)
+                                 warm_start=_warm_start(args.warm_start),
+                                 progress=not args.json, out=out)
         files = write_results(result, out)
     s = result.summary
     keys = ("status", "message", "T", "N", "solve_s", "nlp_iterations", "residual_tip",
@@ -327,12 +366,57 @@ def cmd_optimize(args):
     return 0 if s["status"] == "ok" else 1
 
 
+CONTROLLER_HELP = ("controller TOML path or bundled name (default: the bundled controller file "
+                   "whose 'model' key names the model; flexarm list shows them)")
+
+
+def cmd_check(args):
+    from .check import check
+
+    report = check(args.model_file or args.model, _overrides(args))
+    if args.json:
+        _print_json(report.to_dict())
+    else:
+        print(report.text())
+    return 0 if report.passed else 1
+
+
+def cmd_list(args):
+    from .resources import describe_bundled
+
+    models, controllers = describe_bundled("models"), describe_bundled("controllers")
+    if args.json:
+        _print_json({"models": [{"name": n, "description": d} for n, d, _ in models],
+                     "controllers": [{"name": n, "description": d, "model": m}
+                                     for n, d, m in controllers]})
+        return 0
+    print("models (--model NAME):")
+    for name, description, _ in models:
+        print(f"  {name:24s} {description}")
+    print("controller files (--controller NAME):")
+    for name, description, model in controllers:
+        print(f"  {name:24s} [{model or 'no model key'}] {description}")
+    return 0
+
+
 def build_parser():
     parser = argparse.ArgumentParser(
         prog="flexarm",
         description="Flexible robot manipulators by the structural flexibility matrix method.",
     )
+    parser.add_argument("--version", action="version", version=f"flexarm {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p = sub.add_parser("check", help="vet a model file: mass matrix, energy, rigid limit, modes, "
+                                     "quadrature, static deflection, integrator advice")
+    p.add_argument("model_file", nargs="?", metavar="MODEL",
+                   help="model TOML path or bundled model name (or --model)")
+    _add_model_args(p)
+    p.add_argument("--json", action="store_true",
+                   help='print {"checks": [{name, passed, value, limit, detail}, ...]}')
+    p.set_defaults(func=cmd_check)
+    p = sub.add_parser("list", help="the bundled models and controller files, with descriptions")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_list)
     p = sub.add_parser("fk", help="forward kinematics: the frames of a configuration")
     _add_model_args(p)
     p.add_argument("--q", type=float, nargs="+", metavar="Q",
@@ -348,8 +432,7 @@ def build_parser():
     p = sub.add_parser("ptp", help="point-to-point manoeuvre of the full nonlinear model with "
                                    "any controller file (lqi, lqr, pd, lqg)")
     _add_model_args(p)
-    p.add_argument("--controller", default="lqi_paper",
-                   help="controller TOML path or bundled name (default: lqi_paper)")
+    p.add_argument("--controller", default=None, help=CONTROLLER_HELP)
     p.add_argument("--offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m (sets payload.offset)")
     p.add_argument("--tf", type=float, help="final time, s (default: the controller file's)")
@@ -401,7 +484,7 @@ def build_parser():
                     "are written at the end, also after Ctrl-C (exit 130). Exit 1 when a case\n"
                     "failed (--allow-failures: 0).")
     _add_model_args(p)
-    p.add_argument("--controller", default="lqi_paper")
+    p.add_argument("--controller", default=None, help=CONTROLLER_HELP)
     p.add_argument("--grid", action="append", default=[], metavar="KEY=VALUES")
     p.add_argument("--cases", metavar="FILE.csv")
     p.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
@@ -436,8 +519,8 @@ def build_parser():
                     "Writes trajectory.npz (best_iterate.npz when the result does not stand), "
                     "summary.json, comparison.md, tip.png and joints.png into --out.")
     _add_model_args(p)
-    p.add_argument("--controller", default="lqi_paper",
-                   help="controller TOML (start, target and the LQI weights; default: lqi_paper)")
+    p.add_argument("--controller", default=None,
+                   help="controller TOML (start, target and the LQI weights); " + CONTROLLER_HELP)
     p.add_argument("--T", default="1.5", metavar="S",
                    help="manoeuvre time, s, or 'free' (needs --objective time=W; default 1.5)")
     p.add_argument("--N", type=int, default=100, help="input intervals (default 100)")
@@ -447,15 +530,19 @@ def build_parser():
     p.add_argument("--offset", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m; repeat for a robust design over "
                         "several offsets")
-    p.add_argument("--warm-start", choices=("centred",),
-                   help="first solve with the payload at its mass centre and start from that "
-                        "(use it with --offset: the offset payload rarely converges otherwise)")
+    p.add_argument("--warm-start", nargs="+", metavar="KEY=VALUE",
+                   help="first solve the problem on the model with these overrides and start "
+                        "from that solution, e.g. --warm-start payload.offset=[0,0,0] with "
+                        "--offset (an offset payload rarely converges otherwise)")
     p.add_argument("--robust", choices=("mean", "worst"), default="mean",
                    help="robust vibration term over the offsets (default mean)")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
-                   help="input bounds per joint (default 400 N m, 400 N m, 600 N)")
+                   help="input bounds, one per joint, N m or N (default: the model file's "
+                        "joints.tau_max, else 3x the static load plus the input for the "
+                        "manoeuvre's smoothstep acceleration; see flexarm.Limits.resolved)")
     p.add_argument("--rate-max", type=float, nargs="+", metavar="RATE",
-                   help="joint rate bounds (default 3 rad/s, 3 rad/s, 1.5 m/s)")
+                   help="joint rate bounds, one per joint, rad/s or m/s (default: the model "
+                        "file's joints.rate_max, else 3x the smoothstep's peak rate)")
     p.add_argument("--tip-max", type=float, metavar="M", help="bound on |u|, |v| at the tip, m")
     p.add_argument("--hold", type=float, default=1.0,
                    help="seconds simulated after T to measure the residual (default 1)")

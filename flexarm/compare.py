@@ -220,10 +220,13 @@ def _write(model, results, rows, move_time, spec, tf, limits, out, plots):
         q_t = np.zeros(model.nq)
         q_t[:model.ntau] = spec["target"]
         static = tip_deformation(model, model.static_equilibrium(q_t))
+        fields = model.tip_fields()
         files["tip"] = str(plot_tip_histories(results, out / "tip.png", mark_time=move_time,
-                                              title=f"{model.name}: tip deformation"))
+                                              title=f"{model.name}: tip deformation",
+                                              fields=fields))
         files["residual"] = str(plot_residuals(results, static, out / "residual.png", move_time,
-                                               title="Distance from the static equilibrium"))
+                                               title="Distance from the static equilibrium",
+                                               fields=fields))
         files["joints"] = str(plot_joints_and_inputs(results, out / "joints.png",
                                                      mark_time=move_time))
     return files

@@ -36,12 +36,10 @@ from .controllers import lqg, lqi, lqr, pd
 from .mpc import mpc
 from .errors import ControllerError
 from .references import shaped, smooth_ptp, step
+from .resources import bundled_file, bundled_files
 from .spec import Field, read_toml, validate_table
 
-__all__ = ["load_controller", "controller_from_spec", "CONTROLLERS_DIR", "CONTROLLER_SCHEMA",
-           "KINDS"]
-
-CONTROLLERS_DIR = Path(__file__).resolve().parent.parent / "controllers"
+__all__ = ["load_controller", "controller_from_spec", "CONTROLLER_SCHEMA", "KINDS"]
 
 KINDS = ("lqi", "lqr", "pd", "lqg", "mpc")
 
@@ -49,6 +47,9 @@ CONTROLLER_SCHEMA = {
     "name": Field("str", False, None, describe="the controller's name (default: the file's)"),
     "description": Field("str", False, "", describe="one line on what it is"),
     "model": Field("str", False, None, describe="the bundled model the file is written for"),
+    "default": Field("bool", False, False, describe="the model's default controller file "
+                                                    "(flexarm ptp --model M without "
+                                                    "--controller)"),
     "kind": Field("str", True, choices=KINDS, describe="the control law"),
     "rigid": Field("bool", False, None, describe="design on the rigid sub-model (lqi: true, "
                                                  "lqr: false)"),
@@ -108,10 +109,10 @@ def _resolve(spec):
         if not path.exists():
             raise ControllerError(f"controller file {spec} does not exist.")
         return path
-    bundled = CONTROLLERS_DIR / f"{spec}.toml"
-    if bundled.is_file():
+    bundled = bundled_file("controllers", str(spec))
+    if bundled is not None:
         return bundled
-    names = ", ".join(sorted(p.stem for p in CONTROLLERS_DIR.glob("*.toml")))
+    names = ", ".join(bundled_files("controllers"))
     raise ControllerError(f"no controller named {spec!r}: give a TOML path or one of {names}.")
 
 

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.linalg import eigh
 
 from .chain import Chain
-from .errors import StateError
+from .errors import QueryError, StateError
 from .lagrange import Dynamics, derive
 from .spec import read_model_file
 
@@ -154,7 +154,7 @@ class Model:
         """4x4 homogeneous matrix in {0} of a named frame ("0".."N", "Ne", "N+1", "tip")."""
         f = self.chain.frames_function
         if name not in f.name_out():
-            raise ValueError(f"no frame named {name!r}; frames are {', '.join(f.name_out())}.")
+            raise QueryError(f"no frame named {name!r}; frames are {', '.join(f.name_out())}.")
         return np.array(f(q=self.check_q(q))[name])
 
     def station(self, q, link, xi=1.0, part="outside", point=None):
@@ -162,19 +162,32 @@ class Model:
         segment (``part``: "whole" for a revolute link, "outside" or "inside" for a prismatic
         one); with ``point=(y, z)`` (beam section axes) the position of that cross-section
         point instead (eq. 8)."""
-        index = link - 1 if isinstance(link, int) else int(str(link).removeprefix("link")) - 1
+        names = [lk.name for lk in self.chain.links]
+        try:
+            index = link - 1 if isinstance(link, int) else int(str(link).removeprefix("link")) - 1
+        except ValueError:
+            index = -1
         if not 0 <= index < len(self.chain.links):
-            raise ValueError(f"no link {link!r} in {self.name}.")
+            raise QueryError(f"no link {link!r} in {self.name}; its links are 1 to {len(names)} "
+                             f"({', '.join(names)}).")
         lk = self.chain.links[index]
         if not lk.flexible:
-            raise ValueError(f"{lk.name} is rigid: it has no stations.")
+            raise QueryError(f"{lk.name} is rigid: it has no stations.")
         part = "whole" if not lk.prismatic and part == "outside" else part
-        if not 0.0 <= float(xi) <= 1.0:
-            raise ValueError(f"the station xi must lie in [0, 1], got {xi}.")
-        key = ("station", index, part, float(xi))
+        parts = [s.part for s in lk.segments]
+        if part not in parts:
+            raise QueryError(f"{lk.name} has no {part!r} part (it has {', '.join(parts)}).")
+        try:
+            xi_value = float(xi)
+        except (TypeError, ValueError):
+            xi_value = math.nan
+        if not 0.0 <= xi_value <= 1.0:
+            raise QueryError(f"the station xi must lie in [0, 1] (0 at the clamped end, 1 at the "
+                             f"free end), got {xi}.")
+        key = ("station", index, part, xi_value)
         cache = self.chain.__dict__.setdefault("_stations", {})
         if key not in cache:
-            cache[key] = self.chain.station_function(index, part, float(xi))
+            cache[key] = self.chain.station_function(index, part, xi_value)
         T = np.array(cache[key](self.check_q(q)))
         if point is None:
             return T
@@ -223,6 +236,46 @@ class Model:
         w2 = eigh(K, M, eigvals_only=True)
         return np.sqrt(np.clip(w2, 0, None)) / (2 * math.pi)
 
+    def tip_fields(self):
+        """The tip deformations this model has, for labels, tables and figure panels.
+
+        The tip of the last flexible link (its outside part on a prismatic joint): ``u`` is the
+        deflection in its first bending plane, ``v`` in its second, ``phi`` its twist, each the
+        sum of that field's modal coordinates (modes are 1 at the tip), as in
+        :func:`flexarm.simulate.tip_deformation`. Fields without modes are left out.
+
+        Returns
+        -------
+        list of dict
+            ``key`` ("u", "v" or "phi"), ``coordinates`` (their names), ``index`` (into q),
+            ``label`` (e.g. "u1 + u2: tip deflection of link3 along x3"), ``short`` (e.g.
+            "deflection along x3"), ``unit`` ("mm" or "mrad") and ``scale`` (SI to that unit).
+        """
+        for link in reversed(self.chain.links):
+            if not link.flexible:
+                continue
+            seg = link.segments[0]
+            frame = link.index + 1
+            axes = [f"{'xyz'[int(np.argmax(np.abs(link.axis_matrix[:, k])))]}{frame}"
+                    for k in range(3)]  # link axes of the beam's x (neutral axis), y, z
+            out = []
+            for (kind, plane), (_, sl) in seg.slices().items():
+                if kind not in ("bend", "torsion"):
+                    continue
+                index = list(range(sl.start, sl.stop))
+                names = [self.coordinates[i] for i in index]
+                if kind == "bend":
+                    key, unit = ("u", "v")[plane], "mm"
+                    short = f"deflection along {axes[1 + plane]}"
+                else:
+                    key, short, unit = "phi", f"twist about {axes[0]}", "mrad"
+                what = short.replace(" ", f" of {link.name} ", 1)
+                out.append({"key": key, "coordinates": names, "index": index,
+                            "label": f"{' + '.join(names)}: tip {what}", "short": short,
+                            "unit": unit, "scale": 1e3})
+            return sorted(out, key=lambda f: ("v", "u", "phi").index(f["key"]))
+        return []
+
     @property
     def parameters(self):
         """Effective parameter values (SI units), as read from the file after overrides."""
@@ -247,10 +300,10 @@ def _effective_parameters(chain):
     for link, ls in zip(chain.links, spec["links"]):
         if link.flexible:
             out[link.name] = dict(
-                length_m=ls["length"], diameter_m=ls["diameter"], E_Pa=ls["E"], G_Pa=ls["G"],
+                length_m=ls["length"], section=link.section.describe(), E_Pa=ls["E"], G_Pa=ls["G"],
                 density_kg_m3=ls["density"], structural_damping_s=ls["structural_damping"],
                 mass_kg=ls["density"] * link.area * ls["length"], quadrature=ls["quadrature"],
-                theory=ls["theory"], rotation=ls["rotation"],
+                theory=ls["theory"], shear=ls["shear"], rotation=ls["rotation"],
                 segments=[dict(part=s.part, flexible=s.flexible, coordinates=s.coordinate_names())
                           for s in link.segments],
             )

@@ -11,7 +11,7 @@ Names read the same everywhere (design §7):
   1 at the free end;
 - ``root_strain_<field>`` for every bending field of every flexible link: the axial strain
   of the outer fibre at the clamped root, c * d2w/ds2 (Euler-Bernoulli) or c * dpsi/ds
-  (Timoshenko), c the fibre's distance from the neutral axis (half the diameter).
+  (Timoshenko), c the outer fibre's distance from the neutral axis in that plane.
 
 The canonical tip keys ``u`` (first bending plane), ``v`` (second plane) and ``phi``
 (torsion) of :func:`tip_deformation` are kept for summaries that compare models.
@@ -38,18 +38,10 @@ def _outer_segment(link):
 def tip_indices(model):
     """{"u": [...], "v": [...], "phi": [...]}: indices into q of the modal coordinates whose
     sums are the tip deflections in the first and second bending plane and the tip twist of
-    the last flexible link (empty lists for fields the model does not have)."""
+    the last flexible link (:meth:`flexarm.Model.tip_fields`; empty lists for fields the model
+    does not have)."""
     out = {k: [] for k in TIP_KEYS}
-    for link in reversed(model.chain.links):
-        if not link.flexible:
-            continue
-        for (kind, plane), (_, sl) in _outer_segment(link).slices().items():
-            idx = list(range(sl.start, sl.stop))
-            if kind == "bend":
-                out["u" if plane == 0 else "v"] += idx
-            elif kind == "torsion":
-                out["phi"] += idx
-        break
+    out.update({f["key"]: list(f["index"]) for f in model.tip_fields()})
     return out
 
 
@@ -199,7 +191,7 @@ class Outputs:
     def _root_strain(self, q, link, seg, plane):
         fields = seg.slices()
         length = self.model.chain.segment_length(q, link, seg)
-        c = link.diameter / 2  # outer fibre of the solid round section
+        c = link.section.fibre_distance(plane)  # the outer fibre (a surface strain gauge)
         if seg.timoshenko:
             shapes, sl = fields[("rot", plane)]
             slope = shapes(0.0, 1)[:, 0]

@@ -554,7 +554,7 @@ def test_simulate_refuses_an_output_beyond_reason(spherical):
 
 
 @pytest.mark.parametrize("override,needle", [
-    ({"link3.E": 1e300}, "'link3.E' must be within [1000, 1e+13] Pa"),
+    ({"link3.E": 1e300}, "'link3.E' must be within [1000, 1e+18] Pa"),
     ({"payload.offset": [1e6, 0, 0]}, "'payload.offset' must be within [-100, 100] m"),
     ({"link3.modes.bending": 1000}, "'link3.modes.bending' must be within [0, 12]"),
     ({"link3.quadrature": 100000}, "'link3.quadrature' must be within [2, 200]"),

@@ -11,7 +11,8 @@ import pytest
 
 import flexarm
 from flexarm import ControllerError
-from flexarm.controller_files import CONTROLLERS_DIR, controller_from_spec, load_controller
+from flexarm.controller_files import controller_from_spec, load_controller
+from flexarm.resources import bundled_files, controller_for
 
 GOOD = textwrap.dedent("""
     name = "t"
@@ -103,8 +104,13 @@ def test_degrees_convert_only_the_listed_indices():
     assert spec["kind"] == "lqi" and spec["rigid"] is True and len(spec["sha256"]) == 64
 
 
-BUNDLED = sorted(p.stem for p in CONTROLLERS_DIR.glob("*.toml")
-                 if load_controller(p.stem).get("model") == "spherical_rrp")
+BUNDLED = [name for name in bundled_files("controllers")
+           if load_controller(name).get("model") == "spherical_rrp"]
+
+
+def test_the_papers_lqi_is_the_default_controller_of_its_arm():
+    """Seven bundled files are for the paper's arm; the one marked default is the paper's."""
+    assert len(BUNDLED) >= 7 and controller_for("spherical_rrp") == "lqi_paper"
 
 
 @pytest.mark.parametrize("name", BUNDLED)
