@@ -2,9 +2,11 @@
 
 Every controller runs the same task (start, target, tf, dt: the first controller file's, or
 ``task``) on the same model. Each row gives, for the tip's u, v and phi, the peak, the RMS,
-the settling time (2 % of the peak about the static equilibrium at the target) and the
-residual vibration after the move (the largest distance from that equilibrium after
-``move_time``), and for each joint the peak and RMS input and the time the drive saturated.
+the settling time (after which the field stays within 2 % of its largest departure from its
+start value, about the static equilibrium at the target) and the residual vibration after
+the move (the largest distance from that equilibrium after ``move_time``, as
+:func:`flexarm.verify.residual_amplitudes`), and for each joint the peak and RMS input and
+the time the drive saturated.
 """
 
 import csv
@@ -20,6 +22,7 @@ from .io import dumps_json, ensure_dir, versions, write_text_atomic
 from .model import load_model
 from .outputs import TIP_KEYS, tip_deformation
 from .simulate import simulate
+from .verify import residual_amplitudes
 
 __all__ = ["compare", "comparison_rows", "SETTLING_FRACTION"]
 
@@ -41,25 +44,23 @@ def comparison_rows(model, results, move_time):
     """One dict per result: status, tip peaks, RMS, settling times and residuals (SI units,
     names with units), inputs' peak and RMS and time saturated per joint."""
     rows = []
-    q_t = None
     for label, res in results.items():
-        target = res.metadata.get("controller", {}) or {}
-        ref = (target.get("reference") or {}).get("target")
+        described = res.metadata.get("controller", {}) or {}
+        ref = (described.get("reference") or {}).get("target")
         q_t = np.zeros(model.nq)
         q_t[:model.ntau] = ref if ref is not None else res.q[-1, :model.ntau]
         static = tip_deformation(model, model.static_equilibrium(q_t))
-        row = {"controller": label, "kind": (target or {}).get("kind", "open loop"),
+        row = {"controller": label, "kind": described.get("kind", "open loop"),
                "status": res.status, "message": res.message, "wall_s": res.wall_s}
-        late = res.t > move_time + 1e-12
+        residual = residual_amplitudes(res.t, res.tip, move_time, static)
         for k in TIP_KEYS:
             x = np.asarray(res.tip[k])
             unit = "rad" if k == "phi" else "m"
             row[f"peak_tip_{k}_{unit}"] = float(np.max(np.abs(x))) if x.size else float("nan")
             row[f"rms_tip_{k}_{unit}"] = float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
             row[f"settling_{k}_s"] = _settling(res.t, x, static[k]) if x.size else float("nan")
-            row[f"residual_tip_{k}_{unit}"] = (float(np.max(np.abs(x[late] - static[k])))
-                                              if late.any() and res.status == "ok"
-                                              else float("nan"))
+            # a run that ended early (stroke, integrator) has no residual to compare
+            row[f"residual_tip_{k}_{unit}"] = residual[k] if res.status == "ok" else float("nan")
         units = ["N" if j.type == "prismatic" else "N_m" for j in model.chain.joints]
         for j, name in enumerate(model.joint_names):
             tau = res.tau[:, j]
@@ -118,8 +119,8 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
         Time after which the residual vibration is measured: default the longest reference
         among the controllers (a smooth or shaped move), or half of tf when all are steps.
     limits : dict, optional
-        Drive limits for every run (``{"tau": [...], "rate": [...]}``), overriding the
-        controllers' own.
+        Drive limits for every run (``{"tau": [...], "rate": [...]}``), merged key by key
+        over the controllers' own.
     overrides : dict, optional
         Model overrides.
     task : str or Path, optional
@@ -158,6 +159,13 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
             ctrl = as_controller(c)
             if isinstance(ctrl, Controller):
                 ctrl.check_model(arm)
+                ref = ctrl.reference
+                if ref is not None and np.max(np.abs(ref.target - np.asarray(
+                        spec["target"]))) > 1e-9:
+                    raise ControllerError(f"the controller {ctrl.name!r} aims at "
+                                          f"{ref.target.tolist()}, the manoeuvre "
+                                          f"({spec['path']}) at {list(spec['target'])}; a "
+                                          "comparison needs one manoeuvre.")
             label = label or ctrl.name
         if label in built:
             label = f"{label} ({len(built) + 1})"

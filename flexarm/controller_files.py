@@ -220,6 +220,21 @@ def _sized(where, key, values, n):
 
 
 def controller_from_spec(model, spec):
+    """The controller a controller file describes, designed on ``model`` (see
+    :func:`_design`); a design error is one sentence that names the file."""
+    from .errors import FlexarmError
+
+    try:
+        return _design(model, spec)
+    except ControllerError as exc:
+        if str(exc).startswith(spec["path"]):
+            raise
+        raise ControllerError(f"{spec['path']}: {exc}") from None
+    except FlexarmError as exc:
+        raise type(exc)(f"{spec['path']}: {exc}") from None
+
+
+def _design(model, spec):
     """The controller a controller file describes, designed on ``model``: its law, its
     reference (step, or the file's smooth move from start to target), shaped when the file
     says so, with its drive limits and sample time.

@@ -110,7 +110,8 @@ class Controller:
 
     # -- plumbing
     def sampled(self, sample_time):
-        """A copy of this controller evaluated every ``sample_time`` seconds (zero-order hold)."""
+        """A copy of this controller evaluated every ``sample_time`` seconds (zero-order hold;
+        its states advance by forward Euler over the sample)."""
         out = copy.copy(self)
         out.sample_time = _positive(sample_time, "sample_time")
         return out
@@ -163,10 +164,21 @@ def _as_reference(reference):
                           f"or a Trajectory, got {type(reference).__name__}.")
 
 
+def as_array(value, what):
+    """``value`` as a float array, or one sentence saying it is not numbers."""
+    try:
+        out = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ControllerError(f"{what} must be numbers, got {value!r}.") from None
+    if not np.all(np.isfinite(out)):
+        raise ControllerError(f"{what} has a non-finite value.")
+    return out
+
+
 def _full_target(model, target, what="the target"):
-    """(q_t full, joints) of a target given as n_j joint values or nq coordinates."""
+    """The full configuration of a target given as n_j joint values or nq coordinates."""
     nj = model.ntau
-    target = np.asarray(target, dtype=float).ravel()
+    target = as_array(target, what).ravel()
     if target.size == nj:
         q_t = np.zeros(model.nq)
         q_t[:nj] = target
@@ -181,7 +193,7 @@ def _full_target(model, target, what="the target"):
 def weight_matrix(name, W, n, definite):
     """A design weight as an n x n matrix (given square or as its diagonal), checked: finite,
     symmetric, at most ``WEIGHT_MAX``, positive (semi)definite; one sentence naming it else."""
-    W = np.asarray(W, dtype=float)
+    W = as_array(W, name)
     if W.ndim == 0:
         raise ControllerError(f"{name} must be {n}x{n} or {n} diagonal values, got a scalar.")
     if W.ndim == 1:
@@ -226,6 +238,12 @@ def check_design(Q, poles, name):
         raise ControllerError(f"{name}: the design leaves a closed-loop pole at {worst:.3g} "
                               "(not stable); weight the states in Q so that each is "
                               "stabilised.")
+
+
+def _joint_state_index(model):
+    """Indices of the joints and their rates in [q; qd]."""
+    nj = model.ntau
+    return np.concatenate([np.arange(nj), model.nq + np.arange(nj)])
 
 
 def _joint_reference(ref, nj):
@@ -329,8 +347,12 @@ def lqi(model, target, Q, R, rigid=True, sample_time=None):
     LQIController
     """
     nj = model.ntau
-    q_t = _full_target(model, target)
-    sys = linearize(model, q_t, rigid=rigid)
+    if rigid:  # the paper's design: the rigid sub-model at the (undeformed) target
+        q_t = _full_target(model, target)
+        sys = linearize(model, q_t, rigid=True)
+    else:  # the flexible model at its static equilibrium (the modes' sag is their reference)
+        q_t, u_t = target_equilibrium(model, target)
+        sys = linearize(model, q_t, tau=u_t)
     nx = sys.nstates
     Qw = weight_matrix("Q", Q, nx + nj, definite=False)
     Rw = weight_matrix("R", R, nj, definite=True)
@@ -339,10 +361,7 @@ def lqi(model, target, Q, R, rigid=True, sample_time=None):
     K, _, poles = riccati(control.lqr, "LQI", sys, Qw, Rw, integral_action=C)
     K = np.asarray(K)
     check_design(Qw, poles, "LQI")
-    if rigid:
-        index = np.concatenate([np.arange(nj), model.nq + np.arange(nj)])
-    else:
-        index = np.arange(2 * model.nq)
+    index = _joint_state_index(model) if rigid else np.arange(2 * model.nq)
     names = list(sys.state_labels) + [f"int_{c}" for c in model.coordinates[:nj]]
     return LQIController(model, K, np.asarray(poles), q_t, index, rigid, Qw, Rw, names, sys,
                          sample_time=sample_time)
@@ -369,8 +388,7 @@ class LQRController(_StateFeedback):
         self.K, self.poles, self.x_eq, self.u_eq = K, poles, x_eq, u_eq
         self.Q, self.R, self.design_system, self.rigid = Q, R, design_system, rigid
         n, nj = model.nq, model.ntau
-        index = (np.concatenate([np.arange(nj), n + np.arange(nj)]) if rigid
-                 else np.arange(2 * n))
+        index = _joint_state_index(model) if rigid else np.arange(2 * n)
         self._setup(model, index, x_eq[nj:n])
 
     def feedback(self, t, y, xc, ref):
@@ -460,12 +478,21 @@ class PDController(Controller):
         self.Kp, self.Kd, self.gravity_compensation = Kp, Kd, gravity_compensation
         self.target_q = target_q
         n, nj = model.nq, model.ntau
-        self.index = np.concatenate([np.arange(nj), n + np.arange(nj)])
+        self.index = _joint_state_index(model)
         self.measurement_names = list(model.coordinates[:nj]) + [
             f"{c}_dot" for c in model.coordinates[:nj]]
         self._static = static_input_function(model) if gravity_compensation else None
-        self._static_target = (np.array(static_input(model, model.static_equilibrium(target_q)))
-                               if gravity_compensation else None)
+        self._model = model
+        self._statics = {}  # exact static inputs at the targets of the steps followed
+
+    def _static_at(self, joints):
+        key = tuple(np.round(np.asarray(joints, dtype=float), 12))
+        if key not in self._statics:
+            q = np.zeros(self.nq)
+            q[:self.ntau] = joints
+            self._statics[key] = np.array(static_input(self._model,
+                                                       self._model.static_equilibrium(q)))
+        return self._statics[key]
 
     def measurement(self, x):
         return x[list(self.index)]
@@ -478,7 +505,7 @@ class PDController(Controller):
         elif not self.gravity_compensation:
             ff = 0
         elif self.reference is not None and self.reference.is_constant:
-            ff = ca.DM(self._static_target)  # exact: the static equilibrium at the target
+            ff = ca.DM(self._static_at(self.reference.target))  # exact, at the step's target
         else:
             ff = self._static(q_r)
         return ff + ca.DM(self.Kp) * (q_r - y[:nj]) + ca.DM(self.Kd) * (qd_r - y[nj:])
@@ -510,8 +537,8 @@ def pd(model, target, Kp, Kd, gravity_compensation=True, sample_time=None):
     nj = model.ntau
     gains = []
     for name, K in (("Kp", Kp), ("Kd", Kd)):
-        K = np.broadcast_to(np.asarray(K, dtype=float), (nj,)).copy() if np.ndim(K) == 0 \
-            else np.asarray(K, dtype=float).ravel()
+        K = as_array(K, name)
+        K = np.full(nj, float(K)) if K.ndim == 0 else K.ravel()
         if K.size != nj or not np.all(np.isfinite(K)) or np.any(K < 0):
             raise ControllerError(f"{name} must give {nj} finite non-negative gains, got "
                                   f"{np.asarray(K).tolist()}.")
@@ -565,6 +592,13 @@ class LQGController(Controller):
     def initial_state(self, x0):
         return np.asarray(x0, dtype=float)
 
+    def sampled(self, sample_time):
+        """Refused: the observer's stiff modes (|eig A| ~ 1e3 rad/s on the paper's arm) make a
+        forward-Euler update over a sample unstable; a discrete Kalman filter is not yet
+        written. Run the LQG continuous."""
+        raise ControllerError("a sampled LQG needs a discrete observer, which flexarm does "
+                              "not have yet; run the LQG as a continuous law.")
+
     def _u(self, xc, ref):
         ref_x = self.lqr_part._reference_state(ref)
         ff = ref["tau"] if ref.get("tau") is not None else ca.DM(self.u_eq)
@@ -575,7 +609,8 @@ class LQGController(Controller):
 
     def update(self, t, y, xc, ref):
         ode, _ = self._model_dynamics.compiled("ode")
-        u = self._u(xc, ref)
+        # the input the drives applied (after saturation), which the plant got
+        u = ref["u"] if ref.get("u") is not None else self._u(xc, ref)
         predicted = ode(xc, u, ca.DM(self._model_dynamics.parameter_values))
         return predicted + ca.mtimes(ca.DM(self.L), y - self._y(xc))
 
@@ -631,6 +666,9 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
     if unknown:
         raise ControllerError(f"unknown noise key {sorted(unknown)[0]!r} (known: process, "
                               "measurement).")
+    if sample_time is not None:
+        raise ControllerError("a sampled LQG needs a discrete observer, which flexarm does "
+                              "not have yet; run the LQG as a continuous law.")
     lqr_part = lqr(model, target, Q, R, rigid=False)
     labels = outputs.labels(sensors)
     defaults = {"rad": 1e-4, "m": 1e-5, "m/m": 1e-6}

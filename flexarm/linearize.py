@@ -86,8 +86,8 @@ def linearize(model, q, qd=None, tau=None, rigid=False, outputs=None):
         is in ``sys.operating_point`` as a dict (x, u, xdot, and y with outputs).
     """
     q = model.check_q(q)
-    qd = np.zeros(model.nq) if qd is None else model._vector(qd, model.nq, "qd")
-    tau = static_input(model, q, rigid) if tau is None else model._vector(tau, model.ntau, "tau")
+    qd = np.zeros(model.nq) if qd is None else model.check_vector(qd, model.nq, "qd")
+    tau = static_input(model, q, rigid) if tau is None else model.check_vector(tau, model.ntau, "tau")
     _, jac = reduced_dynamics(model, rigid)
     names = model.coordinates[: model.ntau] if rigid else model.coordinates
     n = len(names)

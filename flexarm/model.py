@@ -109,7 +109,8 @@ class Model:
                 )
         return q
 
-    def _vector(self, x, n, what):
+    def check_vector(self, x, n, what):
+        """``x`` as a float vector of ``n`` finite entries, or a StateError naming ``what``."""
         x = np.asarray(x, dtype=float).ravel()
         if x.size != n:
             raise StateError(f"{what} must have {n} entries, got {x.size}.")
@@ -135,7 +136,7 @@ class Model:
 
     def kinetic_energy(self, q, qd):
         """Kinetic energy T(q, qd), J."""
-        e = self.dynamics.energy(self.check_q(q), self._vector(qd, self.nq, "qd"))
+        e = self.dynamics.energy(self.check_q(q), self.check_vector(qd, self.nq, "qd"))
         return float(e[0])
 
     def potential_energy(self, q):
@@ -145,9 +146,9 @@ class Model:
 
     def accelerations(self, q, qd, tau=None):
         """Generalised accelerations qdd from the explicit equations of motion."""
-        tau = np.zeros(self.ntau) if tau is None else self._vector(tau, self.ntau, "tau")
+        tau = np.zeros(self.ntau) if tau is None else self.check_vector(tau, self.ntau, "tau")
         self.mass_matrix(q)
-        out = self.dynamics.explicit(self.check_q(q), self._vector(qd, self.nq, "qd"), tau)
+        out = self.dynamics.explicit(self.check_q(q), self.check_vector(qd, self.nq, "qd"), tau)
         return np.array(out).ravel()
 
     def frame(self, q, name="tip"):

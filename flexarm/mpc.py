@@ -120,12 +120,13 @@ class MPCController(Controller):
         h = self.sample_time
         dx0 = x - ca.DM(self.x_eq)
         targets, ff = [], []
-        for k in range(1, N + 1):
+        for k in range(N + 1):  # the state targets at t + k h (k >= 1), inputs at k < N
             e = self.reference.expressions(t + k * h)
-            r = ca.vertcat(e["q"] - ca.DM(self.x_eq[:nj]), ca.DM.zeros(n - nj),
-                           e["qd"], ca.DM.zeros(n - nj))
-            targets.append(r if e.get("x") is None else e["x"] - ca.DM(self.x_eq))
-            if e.get("tau") is not None:
+            if k >= 1:
+                r = ca.vertcat(e["q"] - ca.DM(self.x_eq[:nj]), ca.DM.zeros(n - nj),
+                               e["qd"], ca.DM.zeros(n - nj))
+                targets.append(r if e.get("x") is None else e["x"] - ca.DM(self.x_eq))
+            if k < N and e.get("tau") is not None:
                 ff.append(e["tau"] - ca.DM(self.u_eq))
         rbar = ca.vertcat(*targets)
         g = 2 * ca.mtimes(ca.DM(self._Gamma.T @ self._Qbar),
@@ -153,6 +154,11 @@ class MPCController(Controller):
                         uba=ca.vertcat(upper, ca.DM.ones(m) * big))
         sol = self._qp(**args)
         return ca.DM(self.u_eq) + sol["x"][:nj]
+
+    def sampled(self, sample_time):
+        """Refused: the MPC's model is discretised at its own sample time."""
+        raise ControllerError("an MPC's prediction model is discretised at its sample time; "
+                              "design another with flexarm.mpc(..., sample_time=h).")
 
     def _details(self):
         return {"horizon": self.horizon, "solver": self.solver,

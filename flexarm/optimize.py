@@ -28,7 +28,6 @@ from .errors import OptimizationError
 from .io import atomic_path
 from .linearize import static_input
 from .outputs import tip_indices
-from .simulate import _fast_functions
 
 __all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
            "Trajectory", "OptimizationError"]
@@ -587,7 +586,7 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
         guess_vars["collocation"] = (Xcv, np.array(S).ravel(), Av, 100 * qs, points[1:])
         # the compiled residual when IPOPT gets the point-by-point derivatives (its values only
         # are used); CasADi's own AD needs the symbolic one (the compiled one has no exact AD)
-        implicit = (_fast_functions(m, "idas")[0] if heavy is not None
+        implicit = (m.dynamics.compiled("implicit")[0] if heavy is not None
                     else m.dynamics.parametric["implicit"]).map(N * d)
         Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
         Z = ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc)  # the points' arguments (q, qd, qdd, tau)

@@ -2,8 +2,9 @@
 
 A reference is a set of CasADi expressions of time (so a closed loop with it stays one ODE for
 CVODES) plus the times where it is not smooth (``breakpoints``: the simulator restarts the
-integrator there). For t < 0 every reference sits at its start; after ``duration`` at its
-target.
+integrator there). A step is its target from t = 0 on; a smooth or shaped move sits at its
+start before 0 and at its target after ``duration``; a trajectory reference is defined on
+[0, T] and rests at its target after T.
 
 - :func:`step`: the paper's step: the reference is the target from t = 0 on.
 - :func:`smooth_ptp`: a rest-to-rest move in T seconds, quintic or jerk-limited (S-curve).
@@ -28,7 +29,10 @@ EI_TOLERANCE = 0.05  # the EI shaper's residual vibration at its design frequenc
 
 
 def _vector(values, what, n=None):
-    out = np.asarray(values, dtype=float).ravel()
+    try:
+        out = np.asarray(values, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise ControllerError(f"{what} must be numbers, got {values!r}.") from None
     if n is not None and out.size != n:
         raise ControllerError(f"{what} must have {n} values, got {out.size}.")
     if not np.all(np.isfinite(out)):
@@ -194,8 +198,10 @@ def smooth_ptp(start, target, T, profile="quintic"):
     """
     if profile not in ("quintic", "scurve"):
         raise ControllerError(f"profile must be 'quintic' or 'scurve', not {profile!r}.")
-    if not (isinstance(T, (int, float)) and math.isfinite(T) and T > 0):
+    if isinstance(T, bool) or not isinstance(T, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(T) or T <= 0:
         raise ControllerError(f"the move time T must be a positive number of seconds, got {T!r}.")
+    T = float(T)
     start = _vector(start, "the start")
     return _SmoothPTP(start, _vector(target, "the target", start.size), T, profile)
 
@@ -226,7 +232,8 @@ class _TrajectoryReference(Reference):
 
     def expressions(self, t):
         n, nj = self.nq, self.nj
-        k = ca.fmin(ca.fmax(ca.floor(t / self.h), 0), self.N - 1)
+        # the interval of t (1e-9 of an interval absorbs the rounding of t / h at its start)
+        k = ca.fmin(ca.fmax(ca.floor(t / self.h + 1e-9), 0), self.N - 1)
         row = self._lookup(k)
         s = t - k * self.h
         q0, v0, c2, c3 = (row[i * n:(i + 1) * n] for i in range(4))
@@ -318,8 +325,12 @@ def residual_vibration(amplitudes, times, frequency_hz, damping_ratio=0.0):
 
 def modal_frequencies(model, joints):
     """Natural frequencies (Hz) and damping ratios of the flexible coordinates with the joints
-    locked, about the static equilibrium at the joint values ``joints``: from the eigenvalues
-    of the damped modal system (M, C, K), C the structural damping (-d rhs / d qd_f)."""
+    locked, about the static equilibrium at the joint values ``joints``: the undamped modes of
+    (M, K) (as :meth:`flexarm.Model.natural_frequencies`, in its order) and each mode's
+    damping ratio phi' C phi / (2 w phi' M phi), C the structural damping (-d rhs / d qd_f);
+    a ratio of 1 or more is an overdamped mode (no shaper applies to it)."""
+    from scipy.linalg import eigh
+
     nj = model.ntau
     q = np.zeros(model.nq)
     q[:nj] = _vector(joints, "the joint values", nj)
@@ -329,19 +340,14 @@ def modal_frequencies(model, joints):
         return np.array([]), np.array([])
     s = model.dynamics.symbols
     C = ca.Function("C", [s["q"], s["qd"], s["tau"], s["p"]], [-ca.jacobian(s["rhs"], s["qd"])])
-    Cq = np.array(C(q, np.zeros(model.nq), np.zeros(nj), model.dynamics.parameter_values))
+    Cf = np.array(C(q, np.zeros(model.nq), np.zeros(nj), model.dynamics.parameter_values))
+    Cf = Cf[np.ix_(fi, fi)]
     M = np.array(model.dynamics.mass_matrix(q))[np.ix_(fi, fi)]
     K = np.array(model.dynamics.stiffness(q))[np.ix_(fi, fi)]
-    Cf = Cq[np.ix_(fi, fi)]
-    n = len(fi)
-    Minv = np.linalg.inv(M)
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ K, -Minv @ Cf]])
-    lam = np.linalg.eigvals(A)
-    lam = lam[lam.imag > 0] if np.any(lam.imag > 0) else lam
-    wn = np.abs(lam)
-    order = np.argsort(wn)
-    wn, lam = wn[order], lam[order]
-    return wn / (2 * math.pi), -lam.real / wn
+    w2, phi = eigh(K, M)  # mass-normalised: phi' M phi = I
+    w = np.sqrt(np.clip(w2, 0.0, None))
+    zeta = np.einsum("ik,ij,jk->k", phi, Cf, phi) / (2 * np.maximum(w, 1e-300))
+    return w / (2 * math.pi), zeta
 
 
 class _Shaped(Reference):
@@ -400,8 +406,9 @@ def shaped(reference, model, shaper="zvd", modes=None):
     freqs, zetas = modal_frequencies(model, reference.target)
     if freqs.size == 0:
         raise ControllerError(f"{model.name} has no flexible modes to shape for.")
-    modes = [0] if modes is None else [int(m) for m in modes]
-    if not modes or any(not 0 <= m < freqs.size for m in modes):
+    modes = [0] if modes is None else list(modes)
+    if not modes or any(isinstance(m, bool) or not isinstance(m, (int, np.integer))
+                        or not 0 <= m < freqs.size for m in modes):
         raise ControllerError(f"modes must be indices 0..{freqs.size - 1} of {model.name}'s "
                               f"modes, got {modes}.")
     A, t = np.array([1.0]), np.array([0.0])

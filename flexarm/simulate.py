@@ -200,7 +200,10 @@ def _limits(model, limits, controller):
         if value is None:
             out[key] = None
             continue
-        arr = np.asarray(value, dtype=float).ravel()
+        try:
+            arr = np.asarray(value, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise SimulationError(f"limits['{key}'] must be numbers, got {value!r}.") from None
         if arr.size == 1:
             arr = np.full(model.ntau, arr[0])
         if arr.size != model.ntau or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
@@ -223,11 +226,14 @@ def _start(model, q0, qd0, reference):
         q = np.concatenate([reference.start, np.zeros(n - nj)])
         q = model.static_equilibrium(model.check_q(q, "the start q0"))
     else:
-        q = np.asarray(q0, dtype=float).ravel()
+        try:
+            q = np.asarray(q0, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise SimulationError(f"q0 must be numbers or 'equilibrium', got {q0!r}.") from None
         if q.size == nj:
             q = np.concatenate([q, np.zeros(n - nj)])
         q = model.check_q(q, "the start q0")
-    qd = np.zeros(n) if qd0 is None else model._vector(qd0, n, "qd0")
+    qd = np.zeros(n) if qd0 is None else model.check_vector(qd0, n, "qd0")
     return q, qd
 
 
@@ -248,23 +254,32 @@ class _Loop:
         return c.reference.expressions(t) if c is not None and c.reference is not None else None
 
     def command(self, t, x, xc, noise=None):
-        """(u_cmd, xc_dot) as MX; ``noise`` is added to the controller's measurement."""
+        """(u_cmd, state) as MX: the law's input (with any feedforward added) and a function
+        ``state(applied)`` giving xc_dot, where ``applied`` is the input the drives apply
+        (after saturation), seen by the controller as ``ref["u"]`` (an observer predicts with
+        it). ``noise`` is added to the controller's measurement."""
         c, nj = self.controller, self.nj
         u = ca.MX.zeros(nj)
-        xc_dot = ca.MX.zeros(self.nc)
+        ref = y = None
         if c is not None:
             ref = self.reference(t)
             if noise is not None:
                 y = c.measurement(x) + noise
-                u, xc_dot = c.feedback(t, y, xc, ref), c.update(t, y, xc, ref)
+                u = c.feedback(t, y, xc, ref)
             else:
-                u, xc_dot = c.law(t, x, xc, ref), c.state_derivative(t, x, xc, ref)
+                u = c.law(t, x, xc, ref)
             u = _column(u, nj, f"the law of {c.name!r}", "the model's joints")
-            xc_dot = _column(xc_dot, self.nc, f"the state derivative of {c.name!r}",
-                             "its n_states")
         if self.ff is not None:
             u = u + self.ff.expressions(t)["tau"]
-        return u, xc_dot
+
+        def state(applied):
+            if c is None:
+                return ca.MX.zeros(0)
+            r = dict(ref or {}, u=applied)
+            xc_dot = c.update(t, y, xc, r) if y is not None else c.state_derivative(t, x, xc, r)
+            return _column(xc_dot, self.nc, f"the state derivative of {c.name!r}",
+                           "its n_states")
+        return u, state
 
     def saturate(self, u):
         tau_max = self.limits["tau"]
@@ -279,7 +294,7 @@ class _Loop:
         s, t0 = ca.MX.sym("s"), ca.MX.sym("t0")
         t = t0 + s
         x, xc, td = X[:2 * n], X[2 * n:2 * n + nc], X[2 * n + nc:]
-        u_cmd, xc_dot = self.command(t, x, xc)
+        u_cmd, state = self.command(t, x, xc)
         u_sat = self.saturate(u_cmd)
         if nr:
             rate = ca.DM(self.limits["rate"])
@@ -287,6 +302,7 @@ class _Loop:
             u = td
         else:
             td_dot, u = ca.MX.zeros(0), u_sat
+        xc_dot = state(u)
         ode_fun, _ = _fast_functions(self.model, "cvodes")
         xdot = ode_fun(x, u, self.p)
         explicit = ca.vertcat(xdot, xc_dot, td_dot)
@@ -375,6 +391,11 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         raise SimulationError(f"tf / dt = {tf / dt:.3g} output samples would need "
                               f"{samples * (6 * n + 4 * nj) * 8 / 1024**3:.3g} GiB; raise dt or "
                               "lower tf.")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) \
+            or max_steps < 1:
+        raise SimulationError(f"max_steps must be a positive integer, got {max_steps!r}.")
+    if noise is not None and not isinstance(noise, dict):
+        raise SimulationError(f"noise must be a dict {{measurement name: std}}, got {noise!r}.")
     controller = as_controller(controller)
     if reference is not None:
         if controller is None:
@@ -420,7 +441,7 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
 
 
 # ---------------------------------------------------------------- continuous loops
-def _chunks(times, breakpoints, tf):
+def _chunks(breakpoints, tf):
     """Chunk boundaries: every CHUNK_S, every breakpoint, and tf."""
     bounds = set(np.arange(0.0, tf, CHUNK_S).tolist()) | {tf}
     bounds |= {b for b in breakpoints if 0 < b < tf}
@@ -445,7 +466,7 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
         if ref is not None:
             breakpoints += list(ref.breakpoints)
     tf = float(times[-1])
-    bounds = _chunks(times, breakpoints, tf)
+    bounds = _chunks(breakpoints, tf)
     x0c = loop.controller.initial_state(np.concatenate([q0, qd0])) if loop.controller else []
     state = np.concatenate([q0, qd0, np.asarray(x0c, dtype=float).ravel()])
     if loop.nr:  # rate-limited drives start holding the arm at q0 (at rest before t = 0)
@@ -482,15 +503,16 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
             break
         _accumulate(stats, F.stats())
         chunk = np.array(res["xf"]).T
-        bad = _first_outside(chunk[:record], stroke)
+        bad = _first_outside(chunk, stroke)  # every point, the chunk's unrecorded end too
         if bad is not None:
             start = state if bad == 0 else chunk[bad - 1]
             t0 = a if bad == 0 else grid_abs[bad - 1]
             dt_search = grid_abs[bad] - t0
             t_cross, last = _locate_crossing(dae, loop.integrator, opts, start, t0, dt_search,
                                              stroke, post if idas else None)
-            out_x.extend(chunk[:bad])
-            out_t.extend(grid_abs[:bad])
+            keep = min(bad, record)
+            out_x.extend(chunk[:keep])
+            out_t.extend(grid_abs[:keep])
             out_x.append(last)
             out_t.append(t_cross)
             status, message = "stroke_limit", _stroke_message(model, last, stroke, t_cross)
@@ -530,7 +552,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
         if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
             raise SimulationError("measurement noise must be finite and non-negative.")
     if isinstance(c, CallableController):
-        law = _callable_law(c, n, nj, tf, sigma, names, rng)
+        law = _callable_law(c, n, nj)
     else:
         law = _compiled_law(loop, h, sigma is not None)
     ode_fun, _ = _fast_functions(model, "cvodes")
@@ -549,25 +571,29 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
     status, message = "ok", f"reached tf = {tf:g} s"
     u_cmd = None
     u_app = _holding_input(loop, q0) if loop.limits["rate"] is not None else None
-    sat_count = np.zeros(nj)
+    sat_count, peak = np.zeros(nj), np.zeros(nj)
     tau_max, rate = loop.limits["tau"], loop.limits["rate"]
     for i, t_ev in enumerate(events):
+        xc_next = xc
         if t_ev in sample_set:
             y_noise = rng.normal(0.0, sigma) if sigma is not None else None
             tic = time.perf_counter()
-            u_cmd, xc_next = law(t_ev, x_state, xc, y_noise)
+            u_cmd, advance = law(t_ev, x_state, xc, y_noise)
             law_s.append(time.perf_counter() - tic)
             target = u_cmd if tau_max is None else np.clip(u_cmd, -tau_max, tau_max)
             if tau_max is not None:
                 sat_count += np.abs(u_cmd) > tau_max
-            if rate is not None and u_app is not None:
+            if rate is not None:  # u_app: the drive's output so far (the holding input first)
                 target = u_app + np.clip(target - u_app, -rate * h, rate * h)
-            u_app, xc = target, xc_next
-        if t_ev in out_set:
+            u_app = target
+            peak = np.maximum(peak, np.abs(u_app))
+            xc_next = advance(u_app)
+        if t_ev in out_set:  # the states at t_ev, before the controller's update
             out_t.append(t_ev)
             out_x.append(np.concatenate([x_state, xc]))
             out_cmd.append(u_cmd)
             out_app.append(u_app)
+        xc = xc_next
         if i + 1 == len(events):
             break
         span = round(events[i + 1] - t_ev, 12)
@@ -594,7 +620,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
             break
         x_state = nxt
     stats["sample_time"] = h
-    stats["law_calls"] = len(law_s)
+    stats["peak_tau_exact"] = peak.tolist()
     stats["controller_stats"] = {
         "sample_time": h, "law_calls": len(law_s),
         "max_solve_s": float(np.max(law_s)) if law_s else 0.0,
@@ -616,26 +642,33 @@ def _holding_input(loop, q0):
 
 
 def _compiled_law(loop, h, with_noise):
-    """Function (t, x, xc[, noise]) -> (u_cmd, xc + h xc_dot) of a CasADi law."""
-    n, nc = loop.n, loop.nc
+    """law(t, x, xc, noise) -> (u_cmd, step) of a CasADi law: ``step(applied)`` advances xc
+    by forward Euler over the sample with the input the drives applied."""
+    n, nc, nj = loop.n, loop.nc, loop.nj
     t, x, xc = ca.MX.sym("t"), ca.MX.sym("x", 2 * n), ca.MX.sym("xc", nc)
+    applied = ca.MX.sym("applied", nj)
     c = loop.controller
     args = [t, x, xc]
     if with_noise:
         noise = ca.MX.sym("noise", len(c.measurement_names))
         args.append(noise)
-        u, xc_dot = loop.command(t, x, xc, noise)
+        u, state = loop.command(t, x, xc, noise)
     else:
-        u, xc_dot = loop.command(t, x, xc)
-    f = ca.Function("law", args, [u, xc + h * xc_dot])
+        u, state = loop.command(t, x, xc)
+    f_u = ca.Function("law", args, [u])
+    f_xc = ca.Function("law_state", args + [applied], [xc + h * state(applied)])
 
     def law(tv, xv, xcv, noise_v):
-        out = f(tv, xv, xcv, noise_v) if with_noise else f(tv, xv, xcv)
-        return np.array(out[0]).ravel(), np.array(out[1]).ravel()
+        a = (tv, xv, xcv, noise_v) if with_noise else (tv, xv, xcv)
+        u_v = np.array(f_u(*a)).ravel()
+        if not np.all(np.isfinite(u_v)):
+            raise ControllerError(f"the law of {c.name!r} gave a non-finite input at t = "
+                                  f"{tv:g} s (a failed solve?).")
+        return u_v, (lambda app: np.array(f_xc(*a, app)).ravel())
     return law
 
 
-def _callable_law(c, n, nj, tf, sigma, names, rng):
+def _callable_law(c, n, nj):
     def law(tv, xv, xcv, noise_v):
         meas = xv if noise_v is None else xv + noise_v
         try:
@@ -649,7 +682,7 @@ def _callable_law(c, n, nj, tf, sigma, names, rng):
         if not np.all(np.isfinite(u)):
             raise ControllerError(f"the controller function {c.name!r} returned a non-finite "
                                   f"input at t = {tv:g} s.")
-        return u, xcv
+        return u, (lambda app: xcv)
     return law
 
 
@@ -666,13 +699,15 @@ def _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, messag
     u_cmd = np.asarray(u_cmd, dtype=float).reshape(m, nj)
     stats["integrator"] = integrator
     stats["rtol"], stats["atol"] = rtol, atol
-    stats["peak_tau"] = np.max(np.abs(u_app), axis=0).tolist() if m else [0.0] * nj
-    if "saturated_s_exact" in stats:
+    if "peak_tau_exact" in stats:  # a sampled run: every sample, not only the outputs
+        stats["peak_tau"] = stats.pop("peak_tau_exact")
         stats["saturated_s"] = stats.pop("saturated_s_exact")
-    elif lim["tau"] is not None and m:
-        stats["saturated_s"] = (np.sum(np.abs(u_cmd) > lim["tau"], axis=0) * dt).tolist()
     else:
-        stats["saturated_s"] = [0.0] * nj
+        stats["peak_tau"] = np.max(np.abs(u_app), axis=0).tolist() if m else [0.0] * nj
+        # the time the command exceeded the bound: its indicator integrated over the samples
+        over = np.abs(u_cmd[:-1]) > lim["tau"] if lim["tau"] is not None and m > 1 else None
+        stats["saturated_s"] = ((np.diff(t)[:, None] * over).sum(axis=0).tolist()
+                                if over is not None else [0.0] * nj)
     outs = {}
     if outputs and m:
         names = list(outputs)

@@ -276,13 +276,12 @@ def _prepare(model_spec, controller_spec, rec):
     from .linearize import reduced_dynamics
     from .controller_files import load_controller
     from .model import load_model
-    from .simulate import _fast_functions
 
     key = (str(model_spec), rec["controller_file"], rec["model_sha256"], rec["controller_sha256"])
     if key not in _WORKERS:
         base, spec = load_model(model_spec), load_controller(rec["controller_file"])
         reduced_dynamics(base, spec.get("rigid", False))
-        _fast_functions(base, "cvodes")
+        base.dynamics.compiled("ode")
         _WORKERS[key] = (base, spec)
     return _WORKERS[key]
 

@@ -147,7 +147,9 @@ def bench_controllers(repeat):
         for _ in range(repeat):
             res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
             walls.append(res.wall_s)
-        extra = f", {res.stats['law_calls']} law calls" if "law_calls" in res.stats else ""
+        cs = res.stats.get("controller_stats")
+        extra = (f", {cs['law_calls']} law calls, law max {1e3 * cs['max_solve_s']:.2f} ms"
+                 if cs else "")
         row(label, statistics.median(walls), "s",
             f"{res.stats['nsteps']} steps{extra}, status {res.status}", key=key)
 

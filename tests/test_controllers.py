@@ -81,10 +81,11 @@ def test_zvd_is_insensitive_to_the_frequency_and_ei_more_so():
 
 def test_a_shaped_reference_uses_the_models_lowest_mode(spherical):
     """shaped() designs on the model's lowest natural frequency at the target (equal to
-    Model.natural_frequencies, the independent eigen-solver, to 1e-9) and its damping ratio:
-    the modal projection phi' C phi / (2 w phi' M phi) of the structural damping C = beta
-    d2(strain)/dq_f2 (beta = 1e-4 s; not beta w / 2, since gravity stiffens K but is not
-    damped), first-order accurate: 1e-4 relative for zeta ~ 3e-3; the impulses are the
+    Model.natural_frequencies, the independent eigen-solver, to 1e-9) and its damping ratio
+    (a modal projection), which equals -Re(lambda)/|lambda| of the damped modal system's
+    lowest eigenvalue pair, with C = beta d2(strain)/dq_f2 built here from the strain energy
+    (beta = 1e-4 s; not beta w / 2, since gravity stiffens K but is not damped): 1e-4
+    relative, the projection's first-order error for zeta ~ 3e-3; the impulses are the
     shaper's and the reference ends at the target."""
     from scipy.linalg import eigh
 
@@ -98,10 +99,13 @@ def test_a_shaped_reference_uses_the_models_lowest_mode(spherical):
     Ks = np.array(ca.Function("Ks", [qs], [ca.hessian(strain, qs)[0]])(q_eq))[np.ix_(fi, fi)]
     M = np.array(spherical.dynamics.mass_matrix(q_eq))[np.ix_(fi, fi)]
     K = np.array(spherical.dynamics.stiffness(q_eq))[np.ix_(fi, fi)]
-    w2, phi = eigh(K, M)
-    v = phi[:, 0]
-    zeta = v @ (1e-4 * Ks) @ v / (2 * np.sqrt(w2[0]) * (v @ M @ v))
-    assert ref.damping_ratios[0] == pytest.approx(zeta, rel=1e-4)
+    n = len(fi)
+    Minv = np.linalg.inv(M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ K, -Minv @ (1e-4 * Ks)]])
+    lam = np.linalg.eigvals(A)
+    lam = lam[lam.imag > 0]
+    low = lam[np.argmin(np.abs(lam))]
+    assert ref.damping_ratios[0] == pytest.approx(-low.real / abs(low), rel=1e-4)
     A, times = shaper_impulses("zvd", f0, ref.damping_ratios[0])
     np.testing.assert_allclose(ref.amplitudes, A)
     np.testing.assert_allclose(ref.times, times)
@@ -121,7 +125,12 @@ def test_smooth_ptp_is_rest_to_rest_and_its_rate_is_its_derivative(profile):
     np.testing.assert_allclose(e["q"][-1], TARGET)
     dq = np.gradient(e["q"], t, axis=0)
     assert np.max(np.abs(dq - e["qd"])[5:-5]) < 1e-4
-    assert np.max(np.abs(e["qd"][[0, -1]])) == 0.0
+    ends = ref.evaluate([0.0, 1.5])
+    np.testing.assert_allclose(ends["qd"], 0.0, atol=1e-12)  # at rest at both ends
+    import casadi as cas
+    tt = cas.MX.sym("t")
+    acc = cas.Function("a", [tt], [ref.profile(tt)[2]])
+    assert abs(float(acc(1e-9))) < 1e-6 and abs(float(acc(1.5 - 1e-9))) < 1e-6
 
 
 # ---------------------------------------------------------------- Kalman filter, LQR
@@ -353,7 +362,6 @@ class JointPD(flexarm.Controller):
         self.kp, self.kd = kp, kd
 
     def law(self, t, x, xc, ref):
-        n = self.nq
         return self.kp * (ref["q"] - x[:3]) - self.kd * xc
 
     def state_derivative(self, t, x, xc, ref):  # first-order filter of the rates, 2 ms
@@ -458,3 +466,102 @@ def test_a_noise_free_lqg_with_an_exact_start_is_its_lqr():
                       flexarm.lqg(model, TARGET, Q, [1e-4] * 3, sensors))]
     np.testing.assert_allclose(runs[1].tau, runs[0].tau, atol=1e-8)
     np.testing.assert_allclose(runs[1].xc, np.hstack([runs[1].q, runs[1].qd]), atol=1e-9)
+
+
+# ---------------------------------------------------------------- the review's findings
+def test_the_lqg_observer_predicts_with_the_saturated_input():
+    """Under saturation the plant gets the clipped input; an observer that predicted with the
+    command would drift (0.035 rad before the fix). With the applied input it stays on the
+    true state (1e-7: integration error only), and the LQG still equals its LQR (1e-6)."""
+    model = flexarm.load_model("spherical_rrp", {"link3.modes.bending": 1,
+                                                 "link3.modes.torsion": 1})
+    Q = np.r_[np.full(model.nq, 1e3), np.full(model.nq, 1.0)]
+    ref = flexarm.smooth_ptp(START, TARGET, 0.5)
+    limits = {"tau": [40.0, 40.0, 150.0]}
+    kw = dict(reference=ref, limits=limits, rtol=1e-10, atol=1e-12)
+    g = flexarm.simulate(model, START, 0.4, 0.01, controller=flexarm.lqg(
+        model, TARGET, Q, [1e-4] * 3, ["theta1", "theta2", "r"]), **kw)
+    assert max(g.stats["saturated_s"]) > 0  # the limits are active
+    np.testing.assert_allclose(g.xc, np.hstack([g.q, g.qd]), atol=1e-7)
+    r = flexarm.simulate(model, START, 0.4, 0.01, controller=flexarm.lqr(model, TARGET, Q,
+                                                                        [1e-4] * 3), **kw)
+    np.testing.assert_allclose(g.q, r.q, atol=1e-6)
+
+
+def test_a_pd_re_aimed_at_another_step_compensates_gravity_there(rigid_arm):
+    """Designed for one target and then following a step to another, the PD's feedforward is
+    the static input at the new target (an offset of 2e-2 rad before the fix): it settles
+    there within 1e-7."""
+    other = [np.pi / 2, 0.0, 0.4]
+    c = flexarm.pd(rigid_arm, TARGET, [300.0, 300.0, 2000.0], [60.0, 60.0, 300.0])
+    res = flexarm.simulate(rigid_arm, START, 6.0, 0.01, controller=c,
+                           reference=flexarm.step(other), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(res.q[-1], other, atol=1e-7)
+
+
+def test_time_saturated_is_the_integral_of_the_indicator(spherical):
+    """The saturated time never exceeds the run and does not depend on the output step: 0.5 s
+    of the saturated LQI step at dt = 0.05 s and 0.001 s agree within one coarse step (0.55 s
+    against 0.467 s before the fix)."""
+    c = flexarm.lqi(spherical, TARGET, PAPER_Q, PAPER_R)
+    runs = [flexarm.simulate(spherical, START, 0.5, dt, controller=c,
+                             limits={"tau": [40.0, 40.0, 150.0]}) for dt in (0.05, 0.001)]
+    for res in runs:
+        assert all(0 < s <= res.t[-1] for s in res.stats["saturated_s"])
+    np.testing.assert_allclose(runs[0].stats["saturated_s"], runs[1].stats["saturated_s"],
+                               atol=0.05)
+
+
+def test_a_sampled_loop_records_states_before_updates_and_peaks_at_every_sample(rigid_arm):
+    """xc at t = 0 is the controller's initial state (zero integrals), not one Euler step on;
+    the peak input does not depend on the output step (every sample counts)."""
+    c = flexarm.lqi(rigid_arm, TARGET, [0.1, 0.1, 0.1, 0, 0, 0, 10, 10, 10], PAPER_R,
+                    sample_time=1e-3)
+    coarse = flexarm.simulate(rigid_arm, START, 0.2, 0.05, controller=c)
+    fine = flexarm.simulate(rigid_arm, START, 0.2, 0.001, controller=c)
+    np.testing.assert_array_equal(fine.xc[0], 0.0)
+    np.testing.assert_allclose(coarse.stats["peak_tau"], fine.stats["peak_tau"], rtol=1e-9)
+
+
+def test_a_continuous_rate_limited_drive_slews_at_most_its_rate(rigid_arm):
+    """The continuous drive (a 1-ms current loop with its output rate clipped) changes its
+    input no faster than the rate between output samples (1e-6 relative: the integrator's
+    tolerance), and ramps at that rate when the step asks more."""
+    c = flexarm.lqi(rigid_arm, TARGET, [0.1, 0.1, 0.1, 0, 0, 0, 10, 10, 10], PAPER_R)
+    rate = np.array([500.0, 500.0, 2000.0])
+    res = flexarm.simulate(rigid_arm, START, 0.2, 0.001, controller=c,
+                           limits={"tau": [40, 40, 150], "rate": rate}, rtol=1e-8, atol=1e-10)
+    slopes = np.abs(np.diff(res.tau, axis=0)) / np.diff(res.t)[:, None]
+    assert np.all(slopes <= rate * (1 + 1e-6))
+    assert np.max(slopes[:, 0]) > 0.99 * rate[0]
+
+
+def test_sampled_lqg_and_resampled_mpc_are_refused(spherical):
+    sensors = ["theta1", "theta2", "r"]
+    with pytest.raises(ControllerError, match="sampled LQG needs a discrete observer"):
+        flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, sensors, sample_time=1e-3)
+    c = flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, sensors)
+    with pytest.raises(ControllerError, match="sampled LQG"):
+        c.sampled(1e-3)
+    m = flexarm.mpc(spherical, TARGET, 5, 0.01, np.ones(18), [1e-4] * 3)
+    with pytest.raises(ControllerError, match="discretised at its sample time"):
+        m.sampled(1e-3)
+
+
+def test_odd_types_are_one_sentence(rigid_arm):
+    c = flexarm.pd(rigid_arm, TARGET, 100.0, 10.0)
+    for kw, needle in ((dict(noise=0.01), "noise must be a dict"),
+                       (dict(limits={"tau": "abc"}), "must be numbers"),
+                       (dict(max_steps="x"), "max_steps"),):
+        with pytest.raises(SimulationError, match=needle):
+            flexarm.simulate(rigid_arm, START, 0.1, 0.01, controller=c, **kw)
+    with pytest.raises(SimulationError, match="q0 must be numbers"):
+        flexarm.simulate(rigid_arm, ["a", "b", "c"], 0.1, 0.01, controller=c)
+    for call in (lambda: flexarm.pd(rigid_arm, TARGET, "a", 1.0),
+                 lambda: flexarm.lqi(rigid_arm, TARGET, "abc", PAPER_R),
+                 lambda: flexarm.lqi(rigid_arm, "x", PAPER_Q, PAPER_R),
+                 lambda: flexarm.step("abc"),
+                 lambda: flexarm.smooth_ptp(START, TARGET, True)):
+        with pytest.raises(ControllerError):
+            call()
+    assert flexarm.smooth_ptp(START, TARGET, np.int64(2)).duration == 2.0

@@ -33,8 +33,7 @@ def test_unconstrained_mpc_with_the_lqr_terminal_cost_is_that_lqr(spherical):
     rng = np.random.default_rng(5)
     for horizon in (1, 5, 20):
         c = flexarm.mpc(spherical, TARGET, horizon, h, Q, R)
-        sys_d = control.c2d(c.design_system if hasattr(c, "design_system") else
-                            flexarm.linearize(spherical, c.x_eq[:9], tau=c.u_eq), h, "zoh")
+        sys_d = control.c2d(flexarm.linearize(spherical, c.x_eq[:9], tau=c.u_eq), h, "zoh")
         np.testing.assert_allclose(c.Ad, sys_d.A, atol=1e-10)
         np.testing.assert_allclose(c.Bd, sys_d.B, atol=1e-10 * np.abs(sys_d.B).max())
         K, _, _ = control.dlqr(sys_d.A, sys_d.B, np.diag(Q), np.diag(R))
@@ -76,9 +75,9 @@ def test_mpc_never_asks_more_than_its_input_bounds(rigid_arm):
 
 def test_the_stroke_constraint_keeps_r_inside(rigid_arm):
     """Aimed at r = 0.74 m (where the paper's LQI overshoots past L3 = 0.77 m), the MPC with a
-    2-cm stroke margin keeps r below L3 - margin on the nonlinear arm (the prediction is
-    linear: 2 mm slack), while without the stroke constraint (margin -> the whole stroke
-    allowed) r overshoots further."""
+    2-cm stroke margin keeps r below L3 - margin on the nonlinear arm within 2 mm (the
+    prediction is linear, the constraint soft; measured 0.7 mm over), while without a margin
+    r overshoots more than 1 mm further (measured 1.6 mm)."""
     Q, R = np.r_[np.full(3, 1e3), np.full(3, 1.0)], np.full(3, 1e-6)
     target = [np.pi / 2, np.pi / 3, 0.74]
     kw = dict(horizon=30, sample_time=0.01, Q=Q, R=R, limits={"tau": [400.0, 400.0, 600.0]})
@@ -87,7 +86,7 @@ def test_the_stroke_constraint_keeps_r_inside(rigid_arm):
     assert res.status == "ok" and res.q[:, 2].max() <= 0.77 - 0.02 + 2e-3
     loose = flexarm.mpc(rigid_arm, target, stroke_margin=0.0, **kw)
     free = flexarm.simulate(rigid_arm, START, 2.0, 0.005, controller=loose)
-    assert free.q[:, 2].max() > res.q[:, 2].max()
+    assert free.q[:, 2].max() > res.q[:, 2].max() + 1e-3
 
 
 def test_cli_ptp_with_the_mpc_file_reports_controller_stats(tmp_path):
@@ -117,3 +116,30 @@ def test_bad_mpc_input_is_one_sentence(rigid_arm):
         args.update(kw)
         with pytest.raises(ControllerError, match=needle):
             flexarm.mpc(rigid_arm, TARGET, **args)
+
+
+class _RampFeedforward(flexarm.Reference):
+    """A reference at rest at the target with the feedforward u_eq + [1000 t, 0, 0]."""
+
+    has_feedforward = True
+
+    def __init__(self, target, u_eq):
+        super().__init__(None, target[:3])
+        self.full, self.u_eq = np.asarray(target), np.asarray(u_eq)
+
+    def expressions(self, t):
+        return {"q": ca.DM(self.target), "qd": ca.DM.zeros(3),
+                "tau": ca.DM(self.u_eq) + ca.vertcat(1000 * t, 0, 0), "x": None}
+
+
+def test_the_mpc_applies_the_feedforward_of_its_own_sample(spherical):
+    """With the input weight dominating, u_0 is the feedforward at the current time t: u_eq at
+    t = 0 and u_eq + 500 at t = 0.5 s, not the next sample's (10 N m late before the fix).
+    Tolerance 0.1 N m: the weights' finite ratio R / (R + B'PB) leaves 0.01 N m (2e-5)."""
+    c = flexarm.mpc(spherical, TARGET, 1, 0.01, np.full(18, 1e-3), np.full(3, 1e3))
+    c = c.with_reference(_RampFeedforward(c.x_eq[:9], c.u_eq))
+    t, xs = ca.MX.sym("t"), ca.MX.sym("x", 18)
+    f = ca.Function("u", [t, xs], [c.law(t, xs, ca.MX.sym("xc", 0), None)])
+    for tv in (0.0, 0.5):
+        u = np.array(f(tv, c.x_eq)).ravel()
+        np.testing.assert_allclose(u, c.u_eq + [1000 * tv, 0, 0], atol=0.1)

@@ -106,8 +106,8 @@ def test_pointwise_derivatives_equal_casadis_own(monkeypatch):
     model = load_model("spherical_rrp", {**ONE_MODE, "payload.offset": [-0.07, -0.07, 0.0]})
     seen = {}
     original = fo._pointwise_derivatives
-    monkeypatch.setattr(fo, "_fast_functions",
-                        lambda m, integrator: (m.dynamics.parametric["implicit"], {}))
+    monkeypatch.setattr(model.dynamics, "compiled",
+                        lambda kind: (model.dynamics.parametric[kind], {}))
 
     def spy(opti, heavy):
         seen["opti"], seen["funs"] = opti, original(opti, heavy)
