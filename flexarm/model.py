@@ -237,6 +237,29 @@ class Model:
         w2 = eigh(K, M, eigvals_only=True)
         return np.sqrt(np.clip(w2, 0, None)) / (2 * math.pi)
 
+    def output(self, name, q, qd=None, qdd=None):
+        """A named output (sensor) at (q, qd, qdd): a joint value or rate by its name,
+        ``tip_position``, ``tip_acceleration``, the last flexible link's tip deflections and
+        twist by the model file's field names, ``root_strain_<field>``
+        (:class:`flexarm.Outputs`; its ``names`` lists them).
+
+        Returns
+        -------
+        float or ndarray (3,)
+        """
+        from .outputs import Outputs
+
+        outputs = Outputs(self)
+        q = self.check_q(q)
+        qd = np.zeros(self.nq) if qd is None else self.check_vector(qd, self.nq, "qd")
+        if qdd is None:
+            if outputs.needs_acceleration([name]):
+                raise StateError(f"the output {name!r} needs the accelerations qdd.")
+            qdd = np.zeros(self.nq)
+        qdd = self.check_vector(qdd, self.nq, "qdd")
+        y = np.array(outputs.function([name])(q, qd, qdd)).ravel()
+        return float(y[0]) if y.size == 1 else y
+
     def tip_fields(self):
         """The tip deformations this model has, for labels, tables and figure panels.
 

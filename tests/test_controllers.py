@@ -340,6 +340,18 @@ def test_sensors_and_their_linearisation(spherical):
                                  "tip_acceleration_z", "u"]
 
 
+def test_model_output_reads_the_named_sensors(spherical):
+    """Model.output gives what Outputs computes: the tip position equals the tip frame
+    (1e-15), a joint value its coordinate, and an acceleration output without qdd is one
+    sentence."""
+    q = np.r_[0.3, 0.4, 0.5, 1e-3, 0, 0, 0, 0, 0]
+    np.testing.assert_allclose(spherical.output("tip_position", q), spherical.frame(q)[:3, 3],
+                               atol=1e-15)
+    assert spherical.output("r", q) == 0.5 and spherical.output("u", q) == pytest.approx(1e-3)
+    with pytest.raises(StateError, match="needs the accelerations"):
+        spherical.output("tip_acceleration", q)
+
+
 def test_root_strain_is_the_outer_fibre_curvature(spherical):
     """u1 = 1 cm of the first clamped-free mode at r = 0.4 m: strain = (D/2) beta_1^2 u1 / r^2
     (the normalised mode's root curvature is beta_1^2 = 3.5160 times the tip value)."""
