@@ -10,7 +10,7 @@ import numpy as np
 
 from .errors import StateError
 
-__all__ = ["linearize", "static_input", "reduced_dynamics"]
+__all__ = ["linearize", "static_input", "reduced_dynamics", "discretize"]
 
 
 def reduced_dynamics(model, rigid):
@@ -134,3 +134,16 @@ def _output_matrices(model, names, q, qd, tau, rigid):
     if not (np.all(np.isfinite(C)) and np.all(np.isfinite(D))):
         raise StateError("the output linearisation is not finite at this state.")
     return C, D, out.labels(names), yv.ravel()
+
+
+def discretize(A, B, h):
+    """Exact zero-order-hold discretisation: (Ad, Bd), the blocks of expm([[A, B], [0, 0]] h),
+    so that x_{k+1} = Ad x_k + Bd u_k for u held over the period h."""
+    from scipy.linalg import expm
+
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    n, m = B.shape
+    E = np.zeros((n + m, n + m))
+    E[:n, :n], E[:n, n:] = A, B
+    F = expm(E * h)
+    return F[:n, :n], F[:n, n:]

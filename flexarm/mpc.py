@@ -22,23 +22,13 @@ import math
 import casadi as ca
 import control
 import numpy as np
-from scipy.linalg import expm
 
 from .controllers import Controller, check_design, riccati, target_equilibrium, weight_matrix
 from .errors import ControllerError
-from .linearize import linearize
+from .linearize import discretize, linearize
 from .references import step
 
 __all__ = ["MPCController", "mpc", "discretize"]
-
-
-def discretize(A, B, h):
-    """Exact zero-order-hold discretisation (Ad, Bd) = the blocks of expm([[A, B], [0, 0]] h)."""
-    n, m = B.shape
-    E = np.zeros((n + m, n + m))
-    E[:n, :n], E[:n, n:] = A, B
-    F = expm(E * h)
-    return F[:n, :n], F[:n, n:]
 
 
 class MPCController(Controller):
