@@ -592,12 +592,10 @@ class LQGController(Controller):
     def initial_state(self, x0):
         return np.asarray(x0, dtype=float)
 
-    def sampled(self, sample_time):
-        """Refused: the observer's stiff modes (|eig A| ~ 1e3 rad/s on the paper's arm) make a
-        forward-Euler update over a sample unstable; a discrete Kalman filter is not yet
-        written. Run the LQG continuous."""
-        raise ControllerError("a sampled LQG needs a discrete observer, which flexarm does "
-                              "not have yet; run the LQG as a continuous law.")
+    #: sampled, the observer integrates between samples with the plant (its measurement
+    #: held over the sample): a forward-Euler step of its stiff modes (|eig A| ~ 1e3 rad/s
+    #: on the paper's arm, and more where the sliding link is short) would diverge
+    states_between_samples = True
 
     def _u(self, xc, ref):
         ref_x = self.lqr_part._reference_state(ref)
@@ -646,6 +644,9 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
         ``{"process": std of the input disturbance per joint (default 1 % of the largest
         static input, at least 0.1), "measurement": std per sensor, a number or a dict by
         name (default 1e-4 rad, 1e-5 m, 1e-6 strain)}``; the covariances of the design.
+    sample_time : float, optional
+        Run sampled: the law every sample_time seconds, the observer integrated between
+        samples with the measurement held (it converges to the continuous LQG as h -> 0).
 
     Returns
     -------
@@ -666,9 +667,6 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
     if unknown:
         raise ControllerError(f"unknown noise key {sorted(unknown)[0]!r} (known: process, "
                               "measurement).")
-    if sample_time is not None:
-        raise ControllerError("a sampled LQG needs a discrete observer, which flexarm does "
-                              "not have yet; run the LQG as a continuous law.")
     lqr_part = lqr(model, target, Q, R, rigid=False)
     labels = outputs.labels(sensors)
     defaults = {"rad": 1e-4, "m": 1e-5, "m/m": 1e-6}

@@ -4,8 +4,9 @@ The state is [q; qd; xc; tau_d] with xc the controller's own states and tau_d th
 outputs (only when they are rate limited). A continuous law is part of the ODE that CVODES
 (BDF, Newton) or IDAS (the implicit DAE M(q) qdd - rhs = 0, qdd algebraic) integrates, with
 no Python call per step. A sampled law (``controller.sample_time``, or a Python callable) is
-evaluated every sample and held (zero-order hold), its states advanced by forward Euler, and
-the plant integrated by CVODES between samples.
+evaluated every sample and held (zero-order hold), its states advanced by forward Euler (an
+observer's instead integrated with the plant, its measurement held), and the plant
+integrated by CVODES between samples.
 
 Drives saturate at ``limits["tau"]`` and, with ``limits["rate"]``, slew at most that fast:
 a continuous loop models the drive as a first-order current loop of ``DRIVE_TIME_CONSTANT``
@@ -558,6 +559,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
     ode_fun, _ = _fast_functions(model, "cvodes")
     x, u = ca.MX.sym("x", 2 * n), ca.MX.sym("u", nj)
     dae = {"x": x, "p": u, "ode": ode_fun(x, u, loop.p)}
+    hybrid = _hybrid_states(loop) if getattr(c, "states_between_samples", False) else None
     x_state = np.concatenate([q0, qd0])
     xc = np.asarray(c.initial_state(x_state), dtype=float).ravel() if nc else np.zeros(0)
     samples = np.arange(0.0, tf - 1e-12, h)
@@ -587,7 +589,10 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
                 target = u_app + np.clip(target - u_app, -rate * h, rate * h)
             u_app = target
             peak = np.maximum(peak, np.abs(u_app))
-            xc_next = advance(u_app)
+            if hybrid is None:
+                xc_next = advance(u_app)
+            else:  # the controller's states integrate with the plant, its measurement held
+                y_held = hybrid["measure"](x_state) + (0.0 if y_noise is None else y_noise)
         if t_ev in out_set:  # the states at t_ev, before the controller's update
             out_t.append(t_ev)
             out_x.append(np.concatenate([x_state, xc]))
@@ -599,9 +604,16 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
         span = round(events[i + 1] - t_ev, 12)
         F = cache.get(span)
         if F is None:
-            F = cache[span] = ca.integrator("sampled", "cvodes", dae, 0.0, span, opts)
+            F = cache[span] = ca.integrator("sampled", "cvodes",
+                                            dae if hybrid is None else hybrid["dae"], 0.0,
+                                            span, opts)
         try:
-            nxt = np.array(F(x0=x_state, p=u_app)["xf"]).ravel()
+            if hybrid is None:
+                nxt = np.array(F(x0=x_state, p=u_app)["xf"]).ravel()
+            else:
+                both = np.array(F(x0=np.concatenate([x_state, xc]),
+                                  p=np.concatenate([u_app, y_held, [t_ev]]))["xf"]).ravel()
+                nxt, xc = both[:2 * n], both[2 * n:]
         except RuntimeError as exc:
             raise_if_interrupted()
             status = "integrator_failure"
@@ -629,6 +641,29 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
     stats["saturated_s_exact"] = (sat_count * h).tolist()
     return (np.array(out_t), np.array(out_x), np.array(out_cmd), np.array(out_app), status,
             message, stats)
+
+
+def _hybrid_states(loop):
+    """For a controller whose states are a continuous observer (``states_between_samples``):
+    the plant and the controller's states integrated together over a sample, with the input
+    and the measurement held, p = [u; y_held; t_sample] (stable and exact where a
+    forward-Euler step of stiff observer modes is not)."""
+    n, nj, nc = loop.n, loop.nj, loop.nc
+    c = loop.controller
+    X, s = ca.MX.sym("X", 2 * n + nc), ca.MX.sym("s")
+    ny = len(c.measurement_names)
+    P = ca.MX.sym("P", nj + ny + 1)
+    u, y, t0 = P[:nj], P[nj:nj + ny], P[nj + ny]
+    x, xc = X[:2 * n], X[2 * n:]
+    ode_fun, _ = _fast_functions(loop.model, "cvodes")
+    t = t0 + s
+    ref = dict(loop.reference(t) or {}, u=u)
+    xc_dot = _column(c.update(t, y, xc, ref), nc, f"the state derivative of {c.name!r}",
+                     "its n_states")
+    xs = ca.MX.sym("x", 2 * n)
+    measure = ca.Function("measure", [xs], [c.measurement(xs)])
+    return {"dae": {"x": X, "t": s, "p": P, "ode": ca.vertcat(ode_fun(x, u, loop.p), xc_dot)},
+            "measure": lambda xv: np.array(measure(xv)).ravel()}
 
 
 def _holding_input(loop, q0):

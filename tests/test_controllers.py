@@ -548,16 +548,39 @@ def test_a_continuous_rate_limited_drive_slews_at_most_its_rate(rigid_arm):
     assert np.max(slopes[:, 0]) > 0.99 * rate[0]
 
 
-def test_sampled_lqg_and_resampled_mpc_are_refused(spherical):
-    sensors = ["theta1", "theta2", "r"]
-    with pytest.raises(ControllerError, match="sampled LQG needs a discrete observer"):
-        flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, sensors, sample_time=1e-3)
-    c = flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, sensors)
-    with pytest.raises(ControllerError, match="sampled LQG"):
-        c.sampled(1e-3)
+def test_a_resampled_mpc_is_refused(spherical):
     m = flexarm.mpc(spherical, TARGET, 5, 0.01, np.ones(18), [1e-4] * 3)
     with pytest.raises(ControllerError, match="discretised at its sample time"):
         m.sampled(1e-3)
+
+
+def test_a_sampled_lqg_converges_to_the_continuous_one_and_takes_seeded_noise():
+    """Sampled, the LQG's observer integrates with the plant between samples, its
+    measurement held (forward Euler of its stiff modes diverged to 1e18 in 46 ms). Holding
+    the measurement and the input for h delays both by O(h): halving h from 4 ms to 1 ms
+    halves the difference from the continuous LQG each time (ratios within 1.8-2.2; measured
+    2.03, 2.02). With seeded noise on the encoders the run is reproducible and ends ok."""
+    model = flexarm.load_model("spherical_rrp", {"link3.modes.bending": 1,
+                                                 "link3.modes.torsion": 1})
+    Q = np.r_[np.full(model.nq, 1e3), np.full(model.nq, 1.0)]
+    sensors = ["theta1", "theta2", "r", "root_strain_u", "root_strain_v"]
+    ref = flexarm.smooth_ptp(START, TARGET, 1.0)
+    kw = dict(reference=ref, rtol=1e-10, atol=1e-12)
+    cont = flexarm.simulate(model, START, 0.3, 0.004, controller=flexarm.lqg(
+        model, TARGET, Q, [1e-4] * 3, sensors), **kw)
+    errors = []
+    for h in (0.004, 0.002, 0.001):
+        c = flexarm.lqg(model, TARGET, Q, [1e-4] * 3, sensors, sample_time=h)
+        res = flexarm.simulate(model, START, 0.3, 0.004, controller=c, **kw)
+        assert res.status == "ok"
+        errors.append(np.max(np.abs(res.q - cont.q)))
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    assert all(1.8 < r < 2.2 for r in ratios), (errors, ratios)
+    noise = {"theta1": 1e-4, "theta2": 1e-4, "r": 1e-5}
+    a, b = (flexarm.simulate(model, START, 0.3, 0.004, controller=c, reference=ref,
+                             noise=noise, seed=3) for _ in range(2))
+    assert a.status == "ok"
+    np.testing.assert_array_equal(a.q, b.q)
 
 
 def test_odd_types_are_one_sentence(rigid_arm):
