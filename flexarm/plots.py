@@ -96,6 +96,14 @@ def _tip_panels(results, fields):
     return panels or [("u", "tip u (no tip deformation)", "mm", 1e3, "tip u")]
 
 
+def _tip_figure(results, fields):
+    """(figure, its column of axes, the panels) of a tip figure: one panel per field."""
+    panels = _tip_panels(results, fields)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.7 * len(panels) + 0.5), sharex=True,
+                             squeeze=False)
+    return fig, axes[:, 0], panels
+
+
 def _mark(axes, t):
     if t is not None:
         for ax in np.ravel(axes):
@@ -133,10 +141,7 @@ def plot_tip_histories(results, path, title="Tip deformation", mark_time=None, f
     -------
     path
     """
-    panels = _tip_panels(results, fields)
-    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.7 * len(panels) + 0.5), sharex=True,
-                             squeeze=False)
-    axes = axes[:, 0]
+    fig, axes, panels = _tip_figure(results, fields)
     for ax, (key, label, unit, scale, short) in zip(axes, panels):
         for i, (name, res) in enumerate(results.items()):
             ax.plot(res.t, scale * np.asarray(res.tip[key]), color=f"C{i}", lw=1.0, label=name)
@@ -168,10 +173,7 @@ def plot_residuals(results, static, path, T, title="Distance from the static equ
     -------
     path
     """
-    panels = _tip_panels(results, fields)
-    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.7 * len(panels) + 0.5), sharex=True,
-                             squeeze=False)
-    axes = axes[:, 0]
+    fig, axes, panels = _tip_figure(results, fields)
     for ax, (key, label, unit, scale, short) in zip(axes, panels):
         for i, (name, res) in enumerate(results.items()):
             dist = np.abs(np.asarray(res.tip[key]) - static[key])
