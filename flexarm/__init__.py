@@ -24,7 +24,7 @@ from .errors import (ControllerError, FlexarmError, ModelFileError, Optimization
 from .linearize import linearize
 from .model import Model, load_model
 from .mpc import MPCController, mpc
-from .optimize import Limits, Objective, Trajectory, optimize_ptp
+from .optimize import Limits, Objective, PathConstraint, Trajectory, optimize_ptp
 from .outputs import Outputs
 from .ptp import run_ptp
 from .references import Reference, shaped, smooth_ptp, step, trajectory_reference
@@ -36,7 +36,7 @@ __version__ = "0.1.0"
 __all__ = [
     "CallableController", "Controller", "ControllerError", "FlexarmError", "LQGController",
     "LQIController", "LQRController", "Limits", "MPCController", "Model", "ModelFileError",
-    "Objective",
+    "Objective", "PathConstraint",
     "OptimizationError", "OutputError", "Outputs", "OverrideError", "PDController",
     "Reference", "SimulationError", "SimulationResult", "StateError", "SweepError",
     "QueryError", "Trajectory", "__version__", "cases_from_csv", "check", "compare",

@@ -29,7 +29,8 @@ from .io import atomic_path
 from .linearize import static_input
 from .outputs import tip_indices
 
-__all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "optimize_ptp",
+__all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "PathConstraint",
+           "Quantities", "optimize_ptp",
            "Trajectory", "OptimizationError"]
 
 
@@ -144,6 +145,54 @@ class Objective:
     twist_length: float = 0.1
     smoothness: float = 3.0
     terminal: float = 1e3  # per joule left at T in a robust design's further models
+
+
+class Quantities:
+    """The model's named quantities at a point of the transcription, for user terms: any
+    :class:`flexarm.Outputs` name that needs no accelerations (``tip_position``, the tip
+    fields, ``root_strain_<field>``, joint values and rates by name), as CasADi expressions
+    of (q, qd)."""
+
+    def __init__(self, model, q, qd):
+        from .outputs import Outputs
+
+        self._outputs, self._q, self._qd = Outputs(model), q, qd
+
+    def __getitem__(self, name):
+        if self._outputs.needs_acceleration([name]):
+            raise OptimizationError(f"the quantity {name!r} needs accelerations; path terms "
+                                    "take positions and rates.")
+        return self._outputs.expression([name], self._q, self._qd, ca.SX.zeros(self._q.shape))
+
+    @property
+    def names(self):
+        """The names a term may use."""
+        return [n for n in self._outputs.names if not self._outputs.needs_acceleration([n])]
+
+
+@dataclass
+class PathConstraint:
+    """A user's path constraint ``lower <= expression(v) <= upper`` at every node and
+    collocation point of the manoeuvre, ``v`` the model's named :class:`Quantities`, e.g. a
+    corridor on the tip's height: ``PathConstraint(lambda v: v["tip_position"][2],
+    upper=0.49)``."""
+
+    expression: object
+    lower: float = -np.inf
+    upper: float = np.inf
+    name: str = "path constraint"
+
+    def function(self, model):
+        """CasADi Function (q, qd) -> the expression, the model's parameters bound."""
+        s = model.dynamics.symbols
+        q, qd = ca.SX.sym("q", model.nq), ca.SX.sym("qd", model.nq)
+        try:
+            expr = ca.SX(self.expression(Quantities(model, q, qd)))
+        except (KeyError, TypeError, NotImplementedError, RuntimeError) as exc:
+            raise OptimizationError(f"the {self.name} cannot be built on {model.name} "
+                                    f"({str(exc).strip().splitlines()[-1][:120]}).") from None
+        expr = ca.substitute(expr, s["p"], ca.DM(model.dynamics.parameter_values))
+        return ca.Function("path_constraint", [q, qd], [ca.vec(expr)])
 
 
 @dataclass
@@ -267,7 +316,7 @@ def _collocation_coefficients(d, scheme):
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                  transcription="collocation", cases=None, models=None, robust="mean",
                  ipopt_options=None, derivatives="pointwise", warm_start=None, progress=False,
-                 verbose=False):
+                 verbose=False, constraints=None):
     """Optimise the joint inputs of a rest-to-rest manoeuvre on the full flexible model.
 
     Parameters
@@ -304,12 +353,18 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         interpolated onto this grid; by default a smooth rest-to-rest path.
     progress : bool
         Show IPOPT's iterations as a progress bar (tqdm).
+    constraints : list of PathConstraint, optional
+        The user's path constraints on the model's named quantities (positions and rates),
+        at every node and collocation point of every model.
 
     Returns
     -------
     Trajectory
     """
     objective = objective or Objective()
+    constraints = list(constraints or [])
+    if not all(isinstance(c, PathConstraint) for c in constraints):
+        raise OptimizationError("constraints must be a list of flexarm.PathConstraint.")
     limits = limits or Limits()
     transcription = _transcription(transcription)
     if cases is not None and models is not None:
@@ -364,7 +419,7 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         qT, tauT = _rest_state(m, target)
         X, vib, guess_vars = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits,
                                          heavy if derivatives == "pointwise" else None,
-                                         rest=np.array([q0, qT]))
+                                         rest=np.array([q0, qT]), constraints=constraints)
         opti.subject_to(X[:, 0] == np.concatenate([q0, np.zeros(m.nq)]))
         if not trajectories:
             opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
@@ -545,7 +600,7 @@ def _scales(m, rest):
     return np.maximum(qs, np.max(np.abs(rest), axis=0))
 
 
-def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
+def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest, constraints=()):
     n, nj = m.nq, m.ntau
     p = ca.DM(m.dynamics.parameter_values)
     # variables scaled to order one by the displacement scales of _scales (unscaled, the tiny
@@ -557,6 +612,7 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
     X = ca.repmat(S, 1, N + 1) * Xv
     lengths = m.chain.prismatic
     rate = np.asarray(limits.rate, float)
+    user = [(c, c.function(m)) for c in constraints]
 
     def path_constraints(Z):
         for j in range(nj):
@@ -569,6 +625,9 @@ def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest):
                 if g[k]:
                     tip = sum(Z[i, :] for i in g[k])
                     opti.subject_to(opti.bounded(-limits.tip, tip, limits.tip))
+        for c, f in user:  # the user's terms, at every point
+            values = f.map(Z.shape[1])(Z[:n, :], Z[n:, :])
+            opti.subject_to(opti.bounded(c.lower, values, c.upper))
 
     def vibration_rate(Z):
         u, v, phi = _tip_rates(m, [Z[n + i, :] for i in range(n)])

@@ -264,3 +264,33 @@ def test_tracking_the_optimised_trajectory_reproduces_the_open_loop_replay(small
     for k in ("u", "v", "phi"):
         bound = 1.1 * rep.metrics["grid_error"][k] + 1e-12
         assert np.max(np.abs(tr.tip[k] - rep.tip[k])) < bound, k
+
+
+def test_a_users_corridor_on_the_tip_height_holds_in_the_replay(small):
+    """The small problem's tip rises to 0.519 m mid-move and ends at 0.466 m. A ceiling at
+    0.49 m, written on the named quantity tip_position, holds at the NLP's points and in the
+    CVODES replay between them (within 2 mm: the replay's joints differ from the NLP's by
+    about 3e-4 rad, i.e. 0.3 mm at the tip, and the 1/8-s grid lets the path bulge between
+    points), where the unconstrained design's replay exceeds it by more than 2 cm."""
+    from flexarm import PathConstraint
+
+    model, free, limits, rep = small
+    height = flexarm_output(model, rep, "tip_position")[:, 2]
+    assert height.max() > 0.49 + 0.02
+    ceiling = PathConstraint(lambda v: v["tip_position"][2], upper=0.49, name="tip corridor")
+    traj = optimize_ptp(model, START, TARGET, T=1.0, N=8, limits=limits, constraints=[ceiling],
+                        objective=Objective(effort=1.0, vibration=0.0))
+    assert traj.status == "ok", traj.message
+    held = replay(model, traj)
+    assert flexarm_output(model, held, "tip_position")[:, 2].max() <= 0.49 + 2e-3
+    with pytest.raises(OptimizationError, match="needs accelerations"):
+        optimize_ptp(model, START, TARGET, T=1.0, N=8, limits=limits, constraints=[
+            PathConstraint(lambda v: v["tip_acceleration"][0], upper=1.0)])
+
+
+def flexarm_output(model, res, name):
+    """A named output along a result, (n, size)."""
+    from flexarm import Outputs
+
+    f = Outputs(model).function([name]).map(res.t.size)
+    return np.array(f(res.q.T, res.qd.T, np.zeros_like(res.q.T))).T
