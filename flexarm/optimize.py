@@ -296,21 +296,13 @@ def _rest_state(model, joints):
 
 
 def _collocation_coefficients(d, scheme):
-    tau = np.append(0, ca.collocation_points(d, scheme))
-    C = np.zeros((d + 1, d + 1))
-    D = np.zeros(d + 1)
-    B = np.zeros(d + 1)
-    for j in range(d + 1):
-        p = np.poly1d([1.0])
-        for r in range(d + 1):
-            if r != j:
-                p *= np.poly1d([1.0, -tau[r]]) / (tau[j] - tau[r])
-        D[j] = p(1.0)
-        dp = np.polyder(p)
-        for r in range(d + 1):
-            C[j, r] = dp(tau[r])
-        B[j] = np.polyint(p)(1.0)
-    return tau, C, D, B
+    """The points (0 first) and CasADi's own collocation coefficients (``collocation_coeff``):
+    C[r, j] the derivative at point j of the Lagrange polynomial of point r, D its value at
+    the interval's end and B its integral over the interval (column and entry 0 unused)."""
+    roots = ca.collocation_points(d, scheme)
+    C, D, B = (np.array(M) for M in ca.collocation_coeff(roots))
+    C = np.hstack([np.zeros((d + 1, 1)), C])
+    return np.append(0.0, roots), C, D.ravel(), np.append(0.0, B.ravel())
 
 
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
