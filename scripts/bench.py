@@ -138,9 +138,10 @@ def bench_controllers(repeat):
     runs = [("LQI step, continuous law", "ptp_lqi_continuous", lqi, None),
             ("LQI step, sampled at 1 kHz (zero-order hold)", "ptp_lqi_sampled_1khz",
              lqi.sampled(1e-3), None)]
-    for name in ("lqi_zvd", "lqr_flexible", "lqg_strain", "pd_gravity"):
+    for name in ("lqi_zvd", "lqr_flexible", "lqg_strain", "pd_gravity", "mpc_paper"):
         c = flexarm.controller_from_spec(model, flexarm.load_controller(name))
-        runs.append((f"{name} (file), continuous law", f"ptp_{name}", c, None))
+        kind = "sampled" if c.sample_time else "continuous"
+        runs.append((f"{name} (file), {kind} law", f"ptp_{name}", c, None))
     for label, key, ctrl, ref in runs:
         simulate(model, spec["start"], 0.01, 0.002, controller=ctrl)  # compile/warm
         walls = []
@@ -152,6 +153,10 @@ def bench_controllers(repeat):
                  if cs else "")
         row(label, statistics.median(walls), "s",
             f"{res.stats['nsteps']} steps{extra}, status {res.status}", key=key)
+        if cs:
+            row(f"  {label}: law per sample, median", 1e3 * cs["median_solve_s"], "ms",
+                f"max {1e3 * cs['max_solve_s']:.3f} ms, sample time {1e3 * cs['sample_time']:g} ms",
+                key=f"{key}_law_median")
 
 
 def bench_optimize(repeat):
