@@ -104,6 +104,8 @@ _REQUIRED = {"lqi": ("Q_diag", "R_diag"), "lqr": ("Q_diag", "R_diag"), "pd": ("K
 
 
 def _resolve(spec):
+    if not isinstance(spec, (str, Path)):
+        raise ControllerError(f"a controller file is a path or a bundled name, got {spec!r}.")
     path = Path(spec)
     if path.suffix == ".toml" or path.exists():
         if not path.exists():
@@ -116,10 +118,12 @@ def _resolve(spec):
     raise ControllerError(f"no controller named {spec!r}: give a TOML path or one of {names}.")
 
 
-def _joint_values(where, key, table):
+def _joint_values(where, key, table, degrees=None):
     clean = validate_table(where, key, table, JOINT_VALUES, ControllerError)
     values = list(clean["q"])
     deg = clean["deg"]
+    if degrees is not None:
+        degrees[key] = list(deg) if isinstance(deg, list) else deg
     if not all(isinstance(k, int) and not isinstance(k, bool) for k in deg) \
             or len(set(deg)) != len(deg) or not all(0 <= k < len(values) for k in deg):
         raise ControllerError(f"{where}: key '{key}.deg' must list distinct integer indices "
@@ -155,11 +159,13 @@ def load_controller(spec):
         if clean[key] is None:
             raise ControllerError(f"{where}: missing key '{key}' (kind '{kind}' needs "
                                   f"{', '.join(required)}).")
+    degrees = {}
     out = {"path": where, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
            "name": clean["name"] or path.stem, "description": clean["description"],
            "kind": kind, "model": clean["model"],
-           "start": _joint_values(where, "start", clean["start"]),
-           "target": _joint_values(where, "target", clean["target"]),
+           "start": _joint_values(where, "start", clean["start"], degrees),
+           "target": _joint_values(where, "target", clean["target"], degrees),
+           "deg": degrees,
            "tf": clean["tf"], "dt": clean["dt"], "sample_time": clean["sample_time"]}
     if len(out["start"]) != len(out["target"]):
         raise ControllerError(f"{where}: 'start.q' and 'target.q' must give as many values.")
@@ -250,8 +256,16 @@ def _design(model, spec):
     flexarm.Controller
     """
     nj, where, kind = model.ntau, spec["path"], spec["kind"]
+    if spec.get("model") and spec["model"] != model.name:
+        raise ControllerError(f"{where}: it is written for the model {spec['model']!r} (its key "
+                              f"'model'), not {model.name!r}; give a controller file for "
+                              f"{model.name} or change that key.")
     for key in ("start", "target"):
         _sized(where, key + ".q", spec[key], nj)
+        for k in spec.get("deg", {}).get(key, []):
+            if model.chain.joints[k].type == "prismatic":
+                raise ControllerError(f"{where}: key '{key}.deg' lists {k}, the prismatic joint "
+                                      f"{model.joint_names[k]} (a length, never in degrees).")
         q = np.zeros(model.nq)
         q[:nj] = spec[key]
         model.check_q(q, f"the {key} of {where}")

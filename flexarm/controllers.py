@@ -232,6 +232,8 @@ def check_design(Q, poles, name):
     if not np.any(Q):
         raise ControllerError(f"{name}: Q is zero, so the gain is zero and the arm would not "
                               "move; weight some states in Q.")
+    if poles is None:  # the weights alone (before the Riccati solver)
+        return
     poles = np.asarray(poles)
     worst = poles[np.argmax(poles.real)]
     if worst.real >= -1e-9 * max(1.0, np.abs(poles).max()):
@@ -323,6 +325,12 @@ class LQIController(_StateFeedback):
                 "R_diag": np.diag(self.R).tolist()}
 
 
+def _flag(value, what):
+    if not isinstance(value, (bool, np.bool_)):
+        raise ControllerError(f"{what} must be True or False, got {value!r}.")
+    return bool(value)
+
+
 def lqi(model, target, Q, R, rigid=True, sample_time=None):
     """LQI designed on the linearisation of ``model`` at ``target`` (the paper's eq. 32).
 
@@ -347,7 +355,7 @@ def lqi(model, target, Q, R, rigid=True, sample_time=None):
     LQIController
     """
     nj = model.ntau
-    if rigid:  # the paper's design: the rigid sub-model at the (undeformed) target
+    if _flag(rigid, "rigid"):  # the paper's design: the rigid sub-model at the target
         q_t = _full_target(model, target)
         sys = linearize(model, q_t, rigid=True)
     else:  # the flexible model at its static equilibrium (the modes' sag is their reference)
@@ -356,6 +364,7 @@ def lqi(model, target, Q, R, rigid=True, sample_time=None):
     nx = sys.nstates
     Qw = weight_matrix("Q", Q, nx + nj, definite=False)
     Rw = weight_matrix("R", R, nj, definite=True)
+    check_design(Qw, None, "LQI")
     C = np.zeros((nj, nx))
     C[:, :nj] = np.eye(nj)  # the integrated errors are those of the joint coordinates
     K, _, poles = riccati(control.lqr, "LQI", sys, Qw, Rw, integral_action=C)
@@ -430,9 +439,10 @@ def lqr(model, target, Q, R, rigid=False, sample_time=None):
     LQRController
     """
     q_eq, u_eq = target_equilibrium(model, target)
-    sys = linearize(model, q_eq, tau=u_eq, rigid=rigid)
+    sys = linearize(model, q_eq, tau=u_eq, rigid=_flag(rigid, "rigid"))
     Qw = weight_matrix("Q", Q, sys.nstates, definite=False)
     Rw = weight_matrix("R", R, model.ntau, definite=True)
+    check_design(Qw, None, "LQR")
     K, _, poles = riccati(control.lqr, "LQR", sys, Qw, Rw)
     K = np.asarray(K)
     check_design(Qw, poles, "LQR")
@@ -546,7 +556,8 @@ def pd(model, target, Kp, Kd, gravity_compensation=True, sample_time=None):
     if not np.any(gains[0] > 0):
         raise ControllerError("Kp is zero: the PD has no stiffness and the arm would not move "
                               "to the target; give positive gains.")
-    return PDController(model, gains[0], gains[1], bool(gravity_compensation),
+    return PDController(model, gains[0], gains[1], _flag(gravity_compensation,
+                                                         "gravity_compensation"),
                         _full_target(model, target), sample_time=sample_time)
 
 
@@ -662,6 +673,9 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
         raise ControllerError("an LQG's sensors must not need accelerations (tip_acceleration "
                               "closes an algebraic loop with the input); use positions, "
                               "rates or strains.")
+    if noise is not None and not isinstance(noise, dict):
+        raise ControllerError(f"noise must be a dict with 'process' and/or 'measurement', got "
+                              f"{noise!r}.")
     noise = dict(noise or {})
     unknown = set(noise) - {"process", "measurement"}
     if unknown:
@@ -686,17 +700,30 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
         if extra:
             raise ControllerError(f"measurement noise given for {sorted(extra)[0]!r}, which "
                                   "is not one of the sensors.")
-    sigma_y = np.asarray(sigma_y, dtype=float)
+    sigma_y = as_array(sigma_y, "the measurement noise")
     u_scale = max(0.1, 0.01 * float(np.abs(lqr_part.u_eq).max()))
-    sigma_w = np.broadcast_to(np.asarray(noise.get("process", u_scale), dtype=float),
-                              (model.ntau,)).astype(float)
+    sigma_w = as_array(noise.get("process", u_scale), "the process noise").ravel()
+    if sigma_w.size == 1:
+        sigma_w = np.full(model.ntau, sigma_w[0])
+    if sigma_w.size != model.ntau:
+        raise ControllerError(f"the process noise must give {model.ntau} values (one per "
+                              f"joint), got {sigma_w.size}.")
     for what, sig in (("measurement", sigma_y), ("process", sigma_w)):
         if not np.all(np.isfinite(sig)) or np.any(sig <= 0):
             raise ControllerError(f"the {what} noise must be positive, got {sig.tolist()}.")
     sys = linearize(model, lqr_part.x_eq[:model.nq], tau=lqr_part.u_eq, outputs=sensors)
     C = np.asarray(sys.C)
     QN, RN = np.diag(sigma_w**2), np.diag(sigma_y**2)
-    L, _, _ = riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # an undetectable pair is judged below, in one sentence
+        L, _, E = riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
+    L = np.asarray(L)
+    if not np.all(np.isfinite(L)) or np.max(np.real(E)) >= 0 or np.abs(L).max() > 1e12:
+        raise ControllerError(f"the sensors {sensors} do not make the state detectable (the "
+                              "Kalman filter has no stable gain); measure positions, e.g. the "
+                              "joint values and a root strain.")
     return LQGController(model, lqr_part, np.asarray(L), sensors, C, QN, RN,
                          sample_time=sample_time)
 

@@ -199,6 +199,13 @@ def mpc(model, target, horizon, sample_time, Q, R, limits=None, stroke_margin=0.
     if not (isinstance(stroke_margin, (int, float)) and stroke_margin >= 0):
         raise ControllerError(f"stroke_margin must be a non-negative length, got "
                               f"{stroke_margin!r}.")
+    if not isinstance(solver, str) or not ca.has_conic(solver):
+        raise ControllerError(f"no QP solver {solver!r} in this CasADi; try 'daqp', 'qpoases', "
+                              "'osqp' or 'qrqp'.")
+    for j, L in model.chain.prismatic:
+        if stroke_margin >= L / 2:
+            raise ControllerError(f"stroke_margin {stroke_margin:g} m leaves no stroke of "
+                                  f"{model.joint_names[j]} (0, {L:g}) m; use less than {L / 2:g}.")
     q_eq, u_eq = target_equilibrium(model, target)
     sys = linearize(model, q_eq, tau=u_eq)
     nx, nj = sys.nstates, model.ntau

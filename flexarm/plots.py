@@ -82,7 +82,7 @@ def _tip_panels(results, fields):
     """The panels of a tip figure: ``fields`` as :meth:`flexarm.Model.tip_fields` gives them,
     or, when None, every tip field that is not identically zero in some result (a field the
     model lacks is exactly zero), labelled by its key alone."""
-    if fields is not None:
+    if fields:  # a rigid arm has none: the placeholder panel below
         return [(f["key"], f["label"], f.get("unit", "mm"), f.get("scale", 1e3),
                  f.get("short", f["key"])) for f in fields]
     panels = []

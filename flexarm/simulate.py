@@ -42,6 +42,8 @@ __all__ = ["simulate", "SimulationResult", "tip_deformation", "DRIVE_TIME_CONSTA
 CHUNK_S = 0.5  # the stroke is checked between chunks of this length
 DRIVE_TIME_CONSTANT = 1e-3  # s: a rate-limited drive's current loop (continuous laws)
 MAX_SAMPLES_BYTES = 2 * 1024**3  # output histories larger than this are refused up front
+MAX_OUTPUT_SAMPLES = 2e6  # each output sample is an integrator output point (1.5e5 per s)
+MAX_LAW_CALLS = 1e6  # a sampled law's calls (each a CVODES restart: about 1 ms on this arm)
 
 
 @dataclass
@@ -194,6 +196,12 @@ def _limits(model, limits, controller):
     unknown = set(merged) - {"tau", "rate"}
     if unknown:
         raise SimulationError(f"unknown limits key {sorted(unknown)[0]!r} (known: tau, rate).")
+    for key, value in merged.items():
+        items = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+        if value is not None and (isinstance(value, (str, bytes)) or not all(
+                isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+                for v in np.ravel(np.asarray(items, dtype=object)))):
+            raise SimulationError(f"limits['{key}'] must be numbers, got {value!r}.")
     out = {}
     units = {"tau": "input bounds", "rate": "input rate bounds"}
     for key in ("tau", "rate"):
@@ -397,6 +405,9 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         raise SimulationError(f"max_steps must be a positive integer, got {max_steps!r}.")
     if noise is not None and not isinstance(noise, dict):
         raise SimulationError(f"noise must be a dict {{measurement name: std}}, got {noise!r}.")
+    if samples > MAX_OUTPUT_SAMPLES:
+        raise SimulationError(f"tf / dt = {tf:g} / {dt:g} s gives {samples:.3g} output samples, "
+                              f"more than {MAX_OUTPUT_SAMPLES:.0e}; lengthen dt or shorten tf.")
     controller = as_controller(controller)
     if reference is not None:
         if controller is None:
@@ -408,6 +419,11 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         if controller.sample_time is not None and controller.sample_time > tf:
             raise SimulationError(f"the sample time {controller.sample_time:g} s exceeds tf = "
                                   f"{tf:g} s.")
+        if controller.sample_time is not None and tf / controller.sample_time > MAX_LAW_CALLS:
+            raise SimulationError(
+                f"tf / sample_time = {tf / controller.sample_time:.3g} law calls (about "
+                f"{tf / controller.sample_time * 1e-3:.3g} s at 1 ms each), more than "
+                f"{MAX_LAW_CALLS:.0e}; lengthen the sample time or shorten tf.")
     ff = None
     if feedforward is not None:
         ff = feedforward if isinstance(feedforward, Reference) else trajectory_reference(feedforward)
@@ -425,6 +441,8 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         raise SimulationError("measurement noise needs a sampled controller (give it a "
                               "sample_time): a continuous law cannot integrate white noise.")
     sensor_fun = None
+    if isinstance(outputs, str):
+        raise SimulationError(f"outputs must be a list of names, got the string {outputs!r}.")
     if outputs:
         sensor_fun = Outputs(model)
         for name in outputs:
@@ -549,7 +567,10 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
         if unknown:
             raise SimulationError(f"no measurement named {unknown[0]!r}; the controller "
                                   f"measures {', '.join(names)}.")
-        sigma = np.array([float(noise.get(k, 0.0)) for k in names])
+        try:
+            sigma = np.array([float(noise.get(k, 0.0)) for k in names])
+        except (TypeError, ValueError):
+            raise SimulationError("measurement noise must be numbers (a std per name).") from None
         if not np.all(np.isfinite(sigma)) or np.any(sigma < 0):
             raise SimulationError("measurement noise must be finite and non-negative.")
     if isinstance(c, CallableController):

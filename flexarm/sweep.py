@@ -460,6 +460,13 @@ def sweep(model, controller, cases, out, workers=None, executor="process", sched
                          "lengthen dt.")
     # validate every case before anything runs: a bad key stops the sweep, a bad value is a case
     base_raw = read_model_file(model)[0]
+    if _controller_object(controller) is None:
+        # a controller file that cannot be designed on the model (e.g. edited to the wrong
+        # size) stops the sweep before any finished case is touched
+        from .model import load_model
+        from .ptp import design_controller
+
+        design_controller(load_model(model), load_controller(controller))
     for case in cases:
         if not isinstance(case, dict) or not case:
             raise SweepError(f"a case must be a non-empty dict of overrides, got {case!r}.")

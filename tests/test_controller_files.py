@@ -95,7 +95,16 @@ def test_design_refuses_weights_that_defeat_the_riccati_solver_and_zero_weights(
         controller_from_spec(spherical, load_controller(zero))
     two = flexarm.load_model("two_link_flexible")
     with pytest.raises(ControllerError, match="'start.q' must give 2 values"):
+        controller_from_spec(two, load_controller(write(tmp_path, GOOD, "nomodel.toml")))
+    with pytest.raises(ControllerError, match="written for the model 'spherical_rrp'"):
         controller_from_spec(two, load_controller("lqi_paper"))
+    three = flexarm.load_model("three_r_forearm")
+    with pytest.raises(ControllerError, match="written for the model"):
+        controller_from_spec(three, load_controller("lqi_paper"))  # 3 joints, another arm
+    degrees_on_r = write(tmp_path, GOOD.replace("deg = [0, 1] }\ntarget", "deg = [0, 1, 2] }\ntarget"),
+                         "degr.toml")
+    with pytest.raises(ControllerError, match="prismatic joint r"):
+        controller_from_spec(spherical, load_controller(degrees_on_r))
 
 
 def test_degrees_convert_only_the_listed_indices():
@@ -151,7 +160,7 @@ def test_cli_ptp_runs_any_kind_and_compare_writes_its_table(tmp_path):
     (("compare", "--controller", "nowhere.toml"), "does not exist"),
     (("compare", "--controller", "lqi_paper", "--move-time", "-1"), "--move-time must be"),
     (("compare", "--model", "two_link_flexible", "--controller", "lqi_paper"),
-     "'start.q' must give 2 values"),
+     "written for the model 'spherical_rrp'"),
     (("ptp", "--controller", "nowhere"), "no controller named 'nowhere'"),
 ])
 def test_cli_controller_bad_input(args, needle, tmp_path):

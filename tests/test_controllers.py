@@ -600,3 +600,68 @@ def test_odd_types_are_one_sentence(rigid_arm):
         with pytest.raises(ControllerError):
             call()
     assert flexarm.smooth_ptp(START, TARGET, np.int64(2)).duration == 2.0
+
+
+def test_the_hostile_testers_reproductions_are_one_sentence(rigid_arm, spherical, tmp_path):
+    """Each was a traceback or silently wrong before: junk flags and limits coerced, an
+    undetectable LQG accepted with a gain of 5.7e26, an impossible MPC stroke margin
+    dropped, a law sampled 3e6 times with no output, a string of outputs iterated."""
+    c = flexarm.pd(rigid_arm, TARGET, 100.0, 10.0)
+    with pytest.raises(ControllerError, match="rigid must be True or False"):
+        flexarm.lqi(rigid_arm, TARGET, PAPER_Q, PAPER_R, rigid="no")
+    with pytest.raises(ControllerError, match="gravity_compensation must be True or False"):
+        flexarm.pd(rigid_arm, TARGET, 100.0, 10.0, gravity_compensation="no")
+    for value in ("40", [True] * 3, b"9"):
+        with pytest.raises(SimulationError, match="must be numbers"):
+            flexarm.simulate(rigid_arm, START, 0.1, 0.01, controller=c, limits={"tau": value})
+    with pytest.raises(ControllerError, match="not make the state detectable"):
+        flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, sensors=["theta1_dot"])
+    with pytest.raises(ControllerError, match="leaves no stroke"):
+        flexarm.mpc(rigid_arm, TARGET, 5, 0.01, np.ones(6), np.ones(3), stroke_margin=0.5)
+    with pytest.raises(SimulationError, match="law calls"):
+        flexarm.simulate(rigid_arm, START, 0.3, 0.01, controller=c.sampled(1e-7))
+    with pytest.raises(SimulationError, match="output samples"):
+        flexarm.simulate(rigid_arm, START, 0.3, 1e-7, controller=c)
+    with pytest.raises(SimulationError, match="list of names"):
+        flexarm.simulate(rigid_arm, START, 0.1, 0.01, controller=c, outputs="tip_position")
+    with pytest.raises(ControllerError, match="process noise must give 3"):
+        flexarm.lqg(spherical, TARGET, np.ones(18), [1e-4] * 3, ["theta1", "theta2", "r"],
+                    noise={"process": [1, 1]})
+    with pytest.raises(ControllerError, match="path or a bundled name"):
+        flexarm.load_controller(None)
+
+
+def test_a_sweep_stops_before_touching_cases_when_its_controller_file_breaks(tmp_path):
+    """Finished cases stay when the controller file is edited to a size that cannot be
+    designed on the model (before: both ok cases were overwritten as bad_parameters)."""
+    from flexarm.controller_files import load_controller
+
+    text = open(load_controller("lqi_paper")["path"]).read()
+    path = tmp_path / "c.toml"
+    path.write_text(text.replace('model = "spherical_rrp"\n', ""))
+    cases = [{"link3.modes.bending": 0, "link3.modes.torsion": 0, "payload.mass": m}
+             for m in (0.1, 0.3)]
+    out = tmp_path / "sw"
+    rows = flexarm.sweep("spherical_rrp", path, cases, out, workers=1, tf=0.2, progress=False,
+                         plots=False)
+    assert [r["status"] for r in rows] == ["ok", "ok"]
+    stamps = {p.name: p.read_bytes() for p in (out / "cases").iterdir()}
+    path.write_text(path.read_text().replace("R_diag = [1e-6, 1e-6, 1e-6]", "R_diag = [1e-6, 1e-6]"))
+    with pytest.raises(ControllerError, match="R must be 3x3"):
+        flexarm.sweep("spherical_rrp", path, cases, out, workers=1, tf=0.2, progress=False,
+                      plots=False)
+    assert {p.name: p.read_bytes() for p in (out / "cases").iterdir()} == stamps
+
+
+def test_cli_ptp_on_a_rigid_arm_draws_a_placeholder_tip_figure(tmp_path):
+    """A model with no flexible modes is valid: ptp ends ok with its figures (before: a
+    ValueError traceback from a tip figure of zero panels)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "flexarm.cli", "ptp", "--set",
+                          "link3.modes.bending=0", "--set", "link3.modes.torsion=0", "--tf", "0.3",
+                          "--no-animation", "--out", str(tmp_path)], capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr
+    assert (tmp_path / "tip.png").read_bytes()[:4] == b"\x89PNG"
