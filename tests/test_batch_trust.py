@@ -458,10 +458,11 @@ def test_ctrl_c_of_a_dask_local_sweep_prints_no_worker_tracebacks(tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_during_ipopt_exits_130_and_writes_no_result(tmp_path):
     """Before: optimize turned Ctrl-C into "IPOPT did not converge", wrote its files and
-    exited 1. (Slow on a fresh cache: the point derivatives are compiled once, ~3 min.)"""
+    exited 1. (N = 30: 90 collocation points, below the 100 from which the per-point
+    derivatives are compiled, about 3 min on a fresh cache.)"""
     proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "optimize", "--set",
                              "link3.modes.bending=1", "--set", "link3.modes.torsion=1", "--T",
-                             "1.0", "--N", "40", "--out", str(tmp_path)],
+                             "1.0", "--N", "30", "--out", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True)
     seen = b""
