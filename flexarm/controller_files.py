@@ -36,7 +36,7 @@ from .controllers import lqg, lqi, lqr, pd
 from .mpc import mpc
 from .errors import ControllerError
 from .references import shaped, smooth_ptp, step
-from .resources import bundled_file, bundled_files
+from .resources import resolve_file
 from .spec import Field, read_toml, validate_table
 
 __all__ = ["load_controller", "controller_from_spec", "CONTROLLER_SCHEMA", "KINDS"]
@@ -104,18 +104,7 @@ _REQUIRED = {"lqi": ("Q_diag", "R_diag"), "lqr": ("Q_diag", "R_diag"), "pd": ("K
 
 
 def _resolve(spec):
-    if not isinstance(spec, (str, Path)):
-        raise ControllerError(f"a controller file is a path or a bundled name, got {spec!r}.")
-    path = Path(spec)
-    if path.suffix == ".toml" or path.exists():
-        if not path.exists():
-            raise ControllerError(f"controller file {spec} does not exist.")
-        return path
-    bundled = bundled_file("controllers", str(spec))
-    if bundled is not None:
-        return bundled
-    names = ", ".join(bundled_files("controllers"))
-    raise ControllerError(f"no controller named {spec!r}: give a TOML path or one of {names}.")
+    return resolve_file("controllers", spec, ControllerError, "controller")
 
 
 def _joint_values(where, key, table, degrees=None):

@@ -31,7 +31,7 @@ from .references import Reference, step, trajectory_reference
 __all__ = ["Controller", "LQIController", "LQRController", "PDController", "LQGController",
            "CallableController", "lqi", "lqr", "pd", "lqg", "tracking", "as_controller",
            "static_input_function", "weight_matrix", "riccati", "check_design",
-           "target_equilibrium"]
+           "target_equilibrium", "positive_seconds"]
 
 WEIGHT_MAX = 1e12  # weights beyond this (relative to the smallest) defeat the Riccati solver
 
@@ -71,7 +71,7 @@ class Controller:
         self.reference = reference
         self.sample_time = None
         if sample_time is not None:
-            self.sample_time = _positive(sample_time, "sample_time")
+            self.sample_time = positive_seconds(sample_time, "sample_time")
         self.name = name or self.kind
         self.limits = None
 
@@ -113,7 +113,7 @@ class Controller:
         """A copy of this controller evaluated every ``sample_time`` seconds (zero-order hold;
         its states advance by forward Euler over the sample)."""
         out = copy.copy(self)
-        out.sample_time = _positive(sample_time, "sample_time")
+        out.sample_time = positive_seconds(sample_time, "sample_time")
         return out
 
     def with_reference(self, reference):
@@ -148,8 +148,9 @@ class Controller:
         return {}
 
 
-def _positive(value, what):
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) \
+def positive_seconds(value, what):
+    """``value`` as a float number of seconds > 0, or one ControllerError sentence."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
             or not math.isfinite(value) or value <= 0:
         raise ControllerError(f"{what} must be a positive number of seconds, got {value!r}.")
     return float(value)

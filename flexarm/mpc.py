@@ -17,13 +17,13 @@ solves it (DAQP by default) inside the law's expression graph, so MPC is one mor
 (``control.dlqr``): without active constraints the first input is that LQR's.
 """
 
-import math
 
 import casadi as ca
 import control
 import numpy as np
 
-from .controllers import Controller, check_design, riccati, target_equilibrium, weight_matrix
+from .controllers import (Controller, check_design, positive_seconds, riccati,
+                          target_equilibrium, weight_matrix)
 from .errors import ControllerError
 from .linearize import discretize, linearize
 from .references import step
@@ -192,10 +192,7 @@ def mpc(model, target, horizon, sample_time, Q, R, limits=None, stroke_margin=0.
     if horizon > 500:
         raise ControllerError(f"an MPC horizon of {horizon} samples makes a QP too large to "
                               "solve every sample; use at most 500.")
-    if isinstance(sample_time, bool) or not isinstance(sample_time, (int, float)) \
-            or not math.isfinite(sample_time) or sample_time <= 0:
-        raise ControllerError(f"the MPC sample_time must be a positive number of seconds, got "
-                              f"{sample_time!r}.")
+    sample_time = positive_seconds(sample_time, "the MPC sample_time")
     if not (isinstance(stroke_margin, (int, float)) and stroke_margin >= 0):
         raise ControllerError(f"stroke_margin must be a non-negative length, got "
                               f"{stroke_margin!r}.")

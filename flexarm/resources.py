@@ -10,8 +10,8 @@ folders beside the package.
 import importlib.resources
 from pathlib import Path
 
-__all__ = ["KINDS", "bundled_dir", "bundled_files", "bundled_file", "describe_bundled",
-           "controller_for"]
+__all__ = ["KINDS", "bundled_dir", "bundled_files", "bundled_file", "resolve_file",
+           "describe_bundled", "controller_for"]
 
 KINDS = ("models", "controllers")
 
@@ -53,6 +53,24 @@ def bundled_files(kind):
 def bundled_file(kind, name):
     """Path of the bundled file ``name`` (without ``.toml``) of one kind, or None."""
     return bundled_files(kind).get(name)
+
+
+def resolve_file(kind, spec, error, word):
+    """Path of a ``word`` file ("model", "controller") given as a TOML path or the name of a
+    bundled one of ``kind``; a bare name is the bundled file even where a folder of that name
+    exists (a results folder). Else ``error`` with one sentence."""
+    if not isinstance(spec, (str, Path)):
+        raise error(f"a {word} file is a path or a bundled name, got {spec!r}.")
+    path = Path(spec)
+    bundled = bundled_files(kind)
+    if str(spec) in bundled and not path.is_file():
+        return bundled[str(spec)]
+    if path.suffix == ".toml" or path.exists():
+        if not path.exists():  # a folder or an unreadable file: read_toml says which
+            raise error(f"{word} file {spec} does not exist.")
+        return path
+    names = ", ".join(bundled) or f"(none: the bundled {kind} are missing from this install)"
+    raise error(f"no {word} named {spec!r}: give a TOML path or one of {names}.")
 
 
 def describe_bundled(kind):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import ModelFileError, OverrideError
-from .resources import bundled_files
+from .resources import resolve_file
 
 __all__ = ["Field", "resolve_model_path", "read_model_file", "read_toml", "validate_table",
            "apply_overrides", "parse_value", "quadrature_needed", "SLENDERNESS"]
@@ -152,16 +152,7 @@ def read_toml(path, error=ModelFileError):
 
 def resolve_model_path(spec):
     """Path of a model given as a TOML path or as the name of a bundled model."""
-    path = Path(spec)
-    bundled = bundled_files("models")
-    if str(spec) in bundled and not path.is_file():
-        return bundled[str(spec)]  # a bare name; a folder of that name (results) does not shadow it
-    if path.suffix == ".toml" or path.exists():
-        if not path.exists():  # a folder or an unreadable file: read_toml says which
-            raise ModelFileError(f"model file {spec} does not exist.")
-        return path
-    names = ", ".join(bundled) or "(none: the bundled models are missing from this install)"
-    raise ModelFileError(f"no model named {spec!r}: give a TOML path or one of {names}.")
+    return resolve_file("models", spec, ModelFileError, "model")
 
 
 def _table_schema(key, table):

@@ -168,3 +168,11 @@ def test_cli_controller_bad_input(args, needle, tmp_path):
     assert out.returncode == 2 and "Traceback" not in out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], out.stderr
+
+
+def test_a_folder_named_like_a_bundled_controller_does_not_shadow_it(tmp_path, monkeypatch):
+    """A results folder called lqi_paper in the working directory: the bare name is still the
+    bundled file (one lookup serves models and controllers)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "lqi_paper").mkdir()
+    assert load_controller("lqi_paper")["kind"] == "lqi"
