@@ -146,7 +146,7 @@ def _finite_list(values, what):
 
 
 def cmd_ptp(args):
-    from .io import ensure_dir
+    from .io import check_writable_dir
     from .plots import animate_arm, plot_joints_and_inputs, plot_tip_histories
     from .ptp import run_ptp
 
@@ -155,7 +155,7 @@ def cmd_ptp(args):
         overrides["payload.offset"] = _finite_list(args.offset, "--offset")
     if args.tf is not None and not (np.isfinite(args.tf) and args.tf > 0):
         raise FlexarmError(f"--tf must be a positive number of seconds, got {args.tf}.")
-    out = ensure_dir(args.out)
+    out = check_writable_dir(args.out)  # created by the first file written
     _resolve_controller(args)
     model, ctrl, res = run_ptp(args.model, args.controller, overrides, args.tf, args.integrator)
     res.save(out / "ptp.npz", csv_too=args.csv)
@@ -195,7 +195,10 @@ def cmd_compare(args):
     if args.move_time is not None and not (np.isfinite(args.move_time) and args.move_time > 0):
         raise FlexarmError(f"--move-time must be a positive number of seconds, got "
                            f"{args.move_time}.")
-    controllers = args.controller or ["lqi_paper"]
+    if args.controller is None:
+        _resolve_controller(args)
+        args.controller = [args.controller]
+    controllers = args.controller
     result = compare(args.model, controllers, tf=args.tf, out=args.out, move_time=args.move_time,
                      overrides=overrides, start=args.start, progress=not args.json)
     rows = result["rows"]
@@ -452,7 +455,8 @@ def build_parser():
                     "run did not end ok.")
     _add_model_args(p)
     p.add_argument("--controller", action="append", metavar="FILE",
-                   help="controller TOML path or bundled name (repeatable; default lqi_paper)")
+                   help="controller TOML path or bundled name (repeatable; default: the "
+                        "model's own controller file)")
     p.add_argument("--tf", type=float, help="final time, s (default: the first file's)")
     p.add_argument("--move-time", type=float, metavar="S",
                    help="time after which the residual vibration is measured (default: the "

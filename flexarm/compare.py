@@ -18,26 +18,13 @@ import numpy as np
 from .controller_files import controller_from_spec, load_controller
 from .controllers import Controller, as_controller
 from .errors import ControllerError
-from .io import dumps_json, ensure_dir, versions, write_text_atomic
+from .io import check_writable_dir, dumps_json, ensure_dir, versions, write_text_atomic
 from .model import load_model
+from .metrics import tip_summary
 from .outputs import TIP_KEYS, tip_deformation
 from .simulate import simulate
-from .verify import residual_amplitudes
 
-__all__ = ["compare", "comparison_rows", "SETTLING_FRACTION"]
-
-SETTLING_FRACTION = 0.02
-
-
-def _settling(t, x, final, fraction=SETTLING_FRACTION):
-    """First time after which |x - final| stays within ``fraction`` of max |x - x(0)|."""
-    scale = np.max(np.abs(x - x[0])) if x.size else 0.0
-    if scale == 0:
-        return 0.0
-    outside = np.nonzero(np.abs(x - final) > fraction * scale)[0]
-    if outside.size == 0:
-        return float(t[0])
-    return float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else float("nan")
+__all__ = ["compare", "comparison_rows"]
 
 
 def comparison_rows(model, results, move_time):
@@ -52,15 +39,9 @@ def comparison_rows(model, results, move_time):
         static = tip_deformation(model, model.static_equilibrium(q_t))
         row = {"controller": label, "kind": described.get("kind", "open loop"),
                "status": res.status, "message": res.message, "wall_s": res.wall_s}
-        residual = residual_amplitudes(res.t, res.tip, move_time, static)
-        for k in TIP_KEYS:
-            x = np.asarray(res.tip[k])
-            unit = "rad" if k == "phi" else "m"
-            row[f"peak_tip_{k}_{unit}"] = float(np.max(np.abs(x))) if x.size else float("nan")
-            row[f"rms_tip_{k}_{unit}"] = float(np.sqrt(np.mean(x**2))) if x.size else float("nan")
-            row[f"settling_{k}_s"] = _settling(res.t, x, static[k]) if x.size else float("nan")
-            # a run that ended early (stroke, integrator) has no residual to compare
-            row[f"residual_tip_{k}_{unit}"] = residual[k] if res.status == "ok" else float("nan")
+        # a run that ended early (stroke, integrator) has no residual to compare
+        row.update(tip_summary(res.t, {k: res.tip[k] for k in TIP_KEYS}, move_time, static,
+                               complete=res.status == "ok"))
         units = ["N" if j.type == "prismatic" else "N_m" for j in model.chain.joints]
         for j, name in enumerate(model.joint_names):
             tau = res.tau[:, j]
@@ -182,6 +163,8 @@ def compare(model="spherical_rrp", controllers=("lqi_paper",), tf=None, out=None
         move_time = max(durations) if durations else tf / 2
     if not (isinstance(move_time, (int, float)) and 0 < move_time < tf):
         raise ControllerError(f"the move time must lie in (0, tf = {tf:g}) s, got {move_time!r}.")
+    if out is not None:
+        check_writable_dir(out)  # before the runs, not after them
     results = {}
     bar = None
     if progress:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .errors import OutputError
 
-__all__ = ["atomic_path", "write_text_atomic", "versions", "ensure_dir", "json_safe",
+__all__ = ["atomic_path", "write_text_atomic", "versions", "ensure_dir", "check_writable_dir", "json_safe",
            "dumps_json", "sha256_file", "RunLock", "remove_stale_temporaries", "LOCK_NAME",
            "flatten_case", "case_columns"]
 
@@ -30,6 +30,34 @@ def ensure_dir(path):
         raise OutputError(f"cannot create the output folder {path} ({exc.strerror}).") from None
     if not os.access(path, os.W_OK):
         raise OutputError(f"the output folder {path} is not writable.")
+    return path
+
+
+def check_writable_dir(path):
+    """Check, before any work, that a folder exists and is writable or can be created there,
+    without creating it (a refused or interrupted run leaves no empty folder behind).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    OutputError
+        When ``path`` or its nearest existing parent is a file or not writable.
+    """
+    path = Path(path)
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise OutputError(f"the output folder {path} cannot be created: {probe} is a file.")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        what = "output folder" if probe == path else "parent folder"
+        raise OutputError(f"the {what} {probe} is not writable.")
     return path
 
 

@@ -32,13 +32,14 @@ import numpy as np
 from .errors import FlexarmError, SweepError
 from .io import (RunLock, atomic_path, case_columns, dumps_json, ensure_dir, flatten_case,
                  json_safe, remove_stale_temporaries, sha256_file, write_text_atomic)
+from .metrics import tip_summary
 from .spec import parse_value
 
 __all__ = ["sweep", "grid_cases", "parse_grid", "cases_from_csv", "case_id", "recipe",
-           "settling_time", "case_metrics", "load_case", "SweepError", "SUMMARY_METRICS",
+           "case_metrics", "load_case", "SweepError", "SUMMARY_METRICS",
            "MAX_CASES"]
 
-FORMAT = 2  # of the case files; a case file of another format is recomputed
+FORMAT = 3  # of the case files; a case file of another format is recomputed
 MAX_CASES = 100000  # default limit of a sweep's size (``max_cases`` raises it)
 MAX_SAMPLES = 5e6  # output samples per case (tf / dt); one case's arrays stay below ~1.5 GB
 _WITH_NPZ = ("ok", "stroke_limit", "integrator_failure")
@@ -218,26 +219,23 @@ def cases_from_csv(path):
 _WORKERS = {}  # per process: (model, controller) -> (base model, controller spec)
 
 
-def settling_time(t, x, fraction=0.02):
-    """First time after which |x - x_final| stays within ``fraction`` of max |x| (NaN for an
-    empty history)."""
-    t, x = np.asarray(t), np.asarray(x)
-    if t.size == 0:
-        return float("nan")
-    band = fraction * np.max(np.abs(x))
-    outside = np.nonzero(np.abs(x - x[-1]) > band)[0]
-    return float(t[0] if outside.size == 0 else t[min(outside[-1] + 1, t.size - 1)])
-
-
-def case_metrics(res):
+def case_metrics(res, static):
     """The summary numbers of one case's result.
 
-    Peak, RMS and final tip deformation (u, v in m; phi in rad), settling times of u, v and
-    phi (2 % of their peak), the residual vibration after the move (the largest |x - x_final|
-    from the move's end on: ``res.metadata["move_end_s"]`` when the result states it, else
-    half the final time tf, the LQI step having settled its joints by then), and the peak
-    input of each joint (``peak_input_<joint>_N_m`` for a revolute joint, ``..._N`` for a
-    prismatic one).
+    Peak, RMS and final tip deformation (u, v in m; phi in rad), and the settling times and
+    residual vibration of u, v and phi as :func:`flexarm.metrics.tip_summary` defines them
+    (the same numbers as :func:`flexarm.compare`): measured against the tip at the static
+    equilibrium at the target, the residual from the move's end on
+    (``res.metadata["move_end_s"]`` when the result states it, else half the final time tf,
+    the LQI step having settled its joints by then). Then the peak input of each joint
+    (``peak_input_<joint>_N_m`` for a revolute joint, ``..._N`` for a prismatic one).
+
+    Parameters
+    ----------
+    res : SimulationResult
+        The case's run.
+    static : dict of float
+        The tip fields (u, v, phi) at the static equilibrium at the target.
 
     Returns
     -------
@@ -249,16 +247,10 @@ def case_metrics(res):
     move_end = float(move_end) if move_end is not None else tf / 2
     row = {"status": res.status, "message": res.message, "wall_s": float(res.wall_s),
            "move_end_s": move_end}
-    late = t >= move_end
+    tip = {f: np.asarray(res.tip[f], dtype=float) for f in _TIP_UNITS}
+    row.update(tip_summary(t, tip, move_end, static, complete=res.status == "ok"))
     for f, unit in _TIP_UNITS.items():
-        x = np.asarray(res.tip[f], dtype=float)
-        empty = x.size == 0
-        row[f"peak_tip_{f}_{unit}"] = float("nan") if empty else float(np.max(np.abs(x)))
-        row[f"rms_tip_{f}_{unit}"] = float("nan") if empty else float(np.sqrt(np.mean(x**2)))
-        row[f"final_tip_{f}_{unit}"] = float("nan") if empty else float(x[-1])
-        row[f"residual_tip_{f}_{unit}"] = float(np.max(np.abs(x[late] - x[-1]))) \
-            if late.any() else float("nan")
-        row[f"settling_{f}_s"] = settling_time(t, x)
+        row[f"final_tip_{f}_{unit}"] = float(tip[f][-1]) if tip[f].size else float("nan")
     tau = np.asarray(res.tau, dtype=float)
     prismatic = set(res.metadata.get("prismatic", []))
     for j in range(tau.shape[1] if tau.ndim == 2 else 0):
@@ -299,6 +291,7 @@ def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
     SHA-256); returns its row. A bad case is a status, never an exception; Ctrl-C is an
     interrupt, never a status (nothing is written)."""
     from .interrupts import interrupted
+    from .outputs import tip_deformation
     from .ptp import simulate_task
 
     cid = case_id(overrides)
@@ -315,7 +308,9 @@ def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
                             recipe_id=rec["recipe_id"])
         path = res.save(cases_dir / f"{cid}.npz")
         npz_sha = sha256_file(path)
-        row = case_metrics(res)
+        q_target = np.zeros(model.nq)
+        q_target[:model.ntau] = spec["target"]
+        row = case_metrics(res, tip_deformation(model, model.static_equilibrium(q_target)))
     except FlexarmError as exc:
         row = {m: float("nan") for m in SUMMARY_METRICS}
         row.update(status="bad_parameters", message=str(exc),

@@ -16,21 +16,12 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .controllers import tracking
+from .metrics import residual_amplitudes
 from .outputs import tip_deformation
 from .references import trajectory_reference
 from .simulate import simulate
 
-__all__ = ["replay", "track", "lqi_step", "verify", "Tolerance", "Verification",
-           "residual_amplitudes"]
-
-
-def residual_amplitudes(t, tip, T, static):
-    """The largest |tip - tip at the static equilibrium| after T, per tip quantity (NaN when
-    the history ends before T, as a failed run's may)."""
-    late = np.asarray(t) > T + 1e-12
-    if not late.any():
-        return {k: float("nan") for k in tip}
-    return {k: float(np.max(np.abs(np.asarray(tip[k])[late] - static[k]))) for k in tip}
+__all__ = ["replay", "track", "lqi_step", "verify", "Tolerance", "Verification"]
 
 
 def _peaks(t, tip, T):

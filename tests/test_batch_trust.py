@@ -614,13 +614,17 @@ def test_case_metrics_measure_the_residual_after_the_stated_move_end():
     res = SimpleNamespace(t=t, tip={"u": u, "v": 0 * t, "phi": 0 * t}, tau=np.ones((t.size, 1)),
                           status="ok", message="", wall_s=0.0, coordinates=["theta1"],
                           metadata={"tf": 1.0, "move_end_s": 0.6, "prismatic": []})
-    m = case_metrics(res)
+    static = {"u": 0.0, "v": 0.0, "phi": 0.0}
+    m = case_metrics(res, static)
     assert m["move_end_s"] == 0.6
-    # after 0.6 s the largest |u - u(1)| is 0.001 (1 - sin 50): the crest of the small wave
-    # against the final value; 1 ms samples of a 50 rad/s sine miss the crest by < 3.2e-4
-    assert m["residual_tip_u_m"] == pytest.approx(0.001 * (1 - np.sin(50.0)), rel=1e-3)
+    # after 0.6 s the largest |u - u_static| is the small wave's crest 0.001; 1-ms samples of
+    # a 50 rad/s sine step 0.05 rad in phase, so they miss the crest by < 1 - cos(0.025) = 3e-4
+    assert m["residual_tip_u_m"] == pytest.approx(0.001, rel=3.2e-4)
+    # the same residual as compare's (one definition in flexarm.metrics)
+    from flexarm.metrics import residual_amplitudes
+    assert m["residual_tip_u_m"] == residual_amplitudes(t, res.tip, 0.6, static)["u"]
     del res.metadata["move_end_s"]  # then tf / 2 = 0.5 s: the large wave counts
-    assert case_metrics(res)["residual_tip_u_m"] > 0.009
+    assert case_metrics(res, static)["residual_tip_u_m"] > 0.009
     assert m["peak_tip_u_m"] == pytest.approx(0.01, rel=1e-3)  # the 1001 samples of sin
 
 

@@ -193,3 +193,32 @@ def test_no_model_name_special_cases_in_the_library():
     root = pathlib.Path(flexarm.__file__).parent
     for path in root.glob("*.py"):
         assert "model.name ==" not in path.read_text(), path
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MODELS)
+def test_check_and_compare_on_every_model(name, capsys, tmp_path):
+    """check runs its oracles to a verdict; compare with the model's own controller file (the
+    default) writes its table, and its residual columns come from flexarm.metrics."""
+    code, out, err = run(capsys, "check", "--model", name, *few_modes(name), "--json")
+    assert code in (0, 1), err
+    assert "passed" in json.loads(out)
+    code, out, err = run(capsys, "compare", "--model", name, *few_modes(name), "--tf", "0.2",
+                         "--json", "--out", str(tmp_path / "compare"))
+    assert code == 0, err
+    data = json.loads(out)
+    assert [r["status"] for r in data["rows"]] == ["ok"]
+    assert (tmp_path / "compare" / "comparison.md").exists()
+
+
+def test_a_refused_run_leaves_no_empty_output_folder(capsys, tmp_path):
+    """Before: ptp created --out, then refused the controller; compare ran every controller
+    before finding --out was a file."""
+    out = tmp_path / "new" / "ptp"
+    code, _, err = run(capsys, "ptp", "--controller", "nowhere.toml", "--out", str(out))
+    assert code == 2 and "nowhere.toml" in err
+    assert not (tmp_path / "new").exists()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code, _, err = run(capsys, "compare", "--out", str(blocker / "sub"), "--tf", "60")
+    assert code == 2 and "is a file" in err

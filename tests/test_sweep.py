@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from flexarm.sweep import (SweepError, case_id, cases_from_csv, grid_cases, parse_grid,
-                           settling_time, sweep)
+                           sweep)
 
 TF = 0.3  # short runs: the file and executor logic, not the physics, is under test here
 
@@ -48,12 +48,6 @@ def test_cases_from_csv(tmp_path):
     missing.write_text("payload.mass,payload.offset.x\n0.2\n")
     with pytest.raises(SweepError, match="missing column"):
         cases_from_csv(missing)
-
-
-def test_settling_time():
-    t = np.linspace(0, 1, 101)
-    phi = np.where(t < 0.5, np.sin(40 * t), 0.001)
-    assert settling_time(t, phi) == pytest.approx(0.5, abs=0.011)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,105 @@
+"""The numbers that summarise a run's tip motion, defined once for ``compare``, ``sweep`` and
+``verify``: peak, RMS, settling time and residual vibration of each tip field.
+
+The reference of the settling time and of the residual is the tip deformation at the static
+equilibrium at the target (the arm at rest there under gravity), so a run that ends displaced
+from the target counts as unsettled, not only one that still rings.
+"""
+
+import numpy as np
+
+__all__ = ["SETTLING_FRACTION", "settling_time", "residual_amplitudes", "tip_summary"]
+
+#: Band of the settling time, as a fraction of the largest excursion from the start.
+SETTLING_FRACTION = 0.02
+
+
+def settling_time(t, x, final, fraction=SETTLING_FRACTION):
+    """First time after which ``|x - final|`` stays within ``fraction`` of the largest
+    excursion ``max |x - x(0)|``.
+
+    Parameters
+    ----------
+    t, x : array_like
+        Sample times (s) and the history of one quantity.
+    final : float
+        The value it should settle to (its static value at the target).
+    fraction : float
+        Width of the band relative to the largest excursion (default 2 %).
+
+    Returns
+    -------
+    float
+        The settling time in s; ``t[0]`` for a history that never leaves the band, NaN for an
+        empty one or one still outside the band at its last sample.
+    """
+    t, x = np.asarray(t, dtype=float), np.asarray(x, dtype=float)
+    if x.size == 0:
+        return float("nan")
+    scale = np.max(np.abs(x - x[0]))
+    if scale == 0:
+        return float(t[0])
+    outside = np.nonzero(np.abs(x - final) > fraction * scale)[0]
+    if outside.size == 0:
+        return float(t[0])
+    return float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else float("nan")
+
+
+def residual_amplitudes(t, tip, T, static):
+    """The largest ``|tip - static|`` after the time T, per tip field.
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times (s).
+    tip : dict of array_like
+        Tip field histories by key.
+    T : float
+        The end of the move (s); samples after it count.
+    static : dict of float
+        Each field's value at the static equilibrium at the target.
+
+    Returns
+    -------
+    dict of float
+        By key; NaN when the history ends before T, as a failed run's may.
+    """
+    late = np.asarray(t) > T + 1e-12
+    if not late.any():
+        return {k: float("nan") for k in tip}
+    return {k: float(np.max(np.abs(np.asarray(tip[k])[late] - static[k]))) for k in tip}
+
+
+def tip_summary(t, tip, move_time, static, complete=True):
+    """Peak, RMS, settling time and residual of every tip field, named with SI units.
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times (s).
+    tip : dict of array_like
+        ``u``, ``v`` (m) and ``phi`` (rad) histories (empty for a field the model lacks).
+    move_time : float
+        The end of the move (s): the residual is measured after it.
+    static : dict of float
+        Each field at the static equilibrium at the target.
+    complete : bool
+        False for a run that stopped early (stroke, integrator): it has no residual (NaN).
+
+    Returns
+    -------
+    dict
+        ``peak_tip_<f>_<unit>``, ``rms_tip_<f>_<unit>``, ``settling_<f>_s`` and
+        ``residual_tip_<f>_<unit>`` for f in u, v (m) and phi (rad).
+    """
+    row = {}
+    for k, x in tip.items():
+        x = np.asarray(x, dtype=float)
+        unit = "rad" if k == "phi" else "m"
+        empty = x.size == 0
+        row[f"peak_tip_{k}_{unit}"] = float("nan") if empty else float(np.max(np.abs(x)))
+        row[f"rms_tip_{k}_{unit}"] = float("nan") if empty else float(np.sqrt(np.mean(x**2)))
+        row[f"settling_{k}_s"] = settling_time(t, x, static[k])
+        row[f"residual_tip_{k}_{unit}"] = float("nan") if empty or not complete else \
+            residual_amplitudes(t, {k: x}, move_time, static)[k]
+    return row
