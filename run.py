@@ -3,9 +3,10 @@
 
     python3 run.py main    # the main job: the paper's manoeuvre and figures, in results/
     python3 run.py test    # the test suite
+    python3 run.py docs    # the Sphinx site, tutorials executed, into docs/_build/html
 
 It creates a local virtual environment in .venv (once), installs flexarm into it with its test
-extra, and runs the job there. Any further arguments go to the job (pytest or the script).
+extra (and, for docs, its docs extra), and runs the job there. Any further arguments go to the job (pytest or the script).
 """
 
 import hashlib
@@ -21,7 +22,7 @@ BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 PY = BIN / ("python.exe" if os.name == "nt" else "python")
 
 
-def ensure_environment():
+def ensure_environment(extras=("test",)):
     if sys.version_info < (3, 11):
         sys.exit("flexarm needs Python 3.11 or newer.")
     if not PY.exists():
@@ -29,21 +30,30 @@ def ensure_environment():
         venv.EnvBuilder(with_pip=True).create(VENV)
     stamp = VENV / ".flexarm-installed"
     digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
-    if not stamp.exists() or stamp.read_text() != digest:
+    # the stamp: the pyproject digest, then the extras installed with it
+    lines = stamp.read_text().split("\n") if stamp.exists() else [""]
+    have = set(lines[1].split(",")) if len(lines) > 1 and lines[0] == digest else set()
+    if not set(extras) <= have:
+        wanted = sorted(have | set(extras))
         print("run.py: installing flexarm and its dependencies into .venv", flush=True)
         subprocess.check_call([str(PY), "-m", "pip", "install", "--quiet", "--upgrade", "pip"])
-        subprocess.check_call([str(PY), "-m", "pip", "install", "--quiet", "-e", f"{ROOT}[test]"])
-        stamp.write_text(digest)
+        subprocess.check_call([str(PY), "-m", "pip", "install", "--quiet", "-e",
+                               f"{ROOT}[{','.join(wanted)}]"])
+        stamp.write_text(digest + "\n" + ",".join(wanted))
 
 
 def main():
     job = sys.argv[1] if len(sys.argv) > 1 else ""
     rest = sys.argv[2:]
-    if job not in ("main", "test"):
-        sys.exit("usage: python3 run.py main|test [arguments]")
-    ensure_environment()
+    if job not in ("main", "test", "docs"):
+        sys.exit("usage: python3 run.py main|test|docs [arguments]")
+    ensure_environment(("test", "docs") if job == "docs" else ("test",))
     if job == "test":
         cmd = [str(PY), "-m", "pytest", *rest]
+    elif job == "docs":
+        # warnings are errors; --keep-going reports all of them (each names its file and object)
+        cmd = [str(PY), "-m", "sphinx", "-W", "--keep-going", "-b", "html", "docs",
+               str(Path("docs") / "_build" / "html"), *rest]
     else:
         main_job = ROOT / "scripts" / "reproduce_paper.py"
         if main_job.exists():

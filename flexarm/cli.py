@@ -15,7 +15,7 @@ from . import __version__
 from .errors import FlexarmError
 from .spec import parse_value
 
-__all__ = ["main"]
+__all__ = ["build_parser", "main"]
 
 MAX_INTERVALS = 2000  # --N x models of an optimisation: about 4.3 GiB of NLP at most
 # NLP memory per interval and model, measured on the paper's arm (9 coordinates, Radau
@@ -400,6 +400,13 @@ def cmd_list(args):
 
 
 def build_parser():
+    """The ``flexarm`` argument parser: every subcommand and flag (the CLI reference of the
+    documentation is generated from it).
+
+    Returns
+    -------
+    argparse.ArgumentParser
+    """
     parser = argparse.ArgumentParser(
         prog="flexarm",
         description="Flexible robot manipulators by the structural flexibility matrix method.",
@@ -560,6 +567,20 @@ def build_parser():
 
 
 def main(argv=None):
+    """Run the ``flexarm`` command line.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        The exit status: the command's (0 on success, 1 when ``check`` finds a failing check
+        or a ``sweep`` case failed), 2 for bad input (one sentence on standard error) or a
+        usage error, 130 after Ctrl-C.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -39,7 +39,8 @@ from .references import shaped, smooth_ptp, step
 from .resources import resolve_file
 from .spec import Field, read_toml, validate_table
 
-__all__ = ["load_controller", "controller_from_spec", "CONTROLLER_SCHEMA", "KINDS"]
+__all__ = ["load_controller", "controller_from_spec", "CONTROLLER_SCHEMA", "KINDS", "JOINT_VALUES",
+           "REFERENCE", "SHAPER", "LIMITS", "NOISE", "APPLIES", "REQUIRED"]
 
 KINDS = ("lqi", "lqr", "pd", "lqg", "mpc")
 
@@ -53,52 +54,62 @@ CONTROLLER_SCHEMA = {
     "kind": Field("str", True, choices=KINDS, describe="the control law"),
     "rigid": Field("bool", False, None, describe="design on the rigid sub-model (lqi: true, "
                                                  "lqr: false)"),
-    "Q_diag": Field("list_nonneg", False, describe="state weights (lqi, lqr, lqg)"),
-    "R_diag": Field("list_nonneg", False, describe="input weights (lqi, lqr, lqg)"),
-    "Kp": Field("list_nonneg", False, describe="joint stiffness gains, N m/rad or N/m (pd)"),
-    "Kd": Field("list_nonneg", False, describe="joint damping gains, N m s/rad or N s/m (pd)"),
+    "Q_diag": Field("list_nonneg", False, describe="state weights (lqi, lqr, lqg, mpc)"),
+    "R_diag": Field("list_nonneg", False, describe="input weights (lqi, lqr, lqg, mpc)"),
+    "Kp": Field("list_nonneg", False, describe="joint stiffness gains (pd)",
+                unit="N m/rad or N/m"),
+    "Kd": Field("list_nonneg", False, describe="joint damping gains (pd)",
+                unit="N m s/rad or N s/m"),
     "gravity_compensation": Field("bool", False, True, describe="static input as "
                                                                 "feedforward (pd)"),
     "sensors": Field("list_str", False, describe="measured outputs (lqg)"),
     "horizon": Field("int", False, None, describe="samples predicted (mpc)"),
-    "stroke_margin": Field("nonneg", False, 0.01, describe="predicted stroke margin, m (mpc)"),
+    "stroke_margin": Field("nonneg", False, 0.01, describe="predicted stroke margin (mpc)",
+                           unit="m"),
     "solver": Field("str", False, "daqp", describe="CasADi QP plugin (mpc)"),
     "start": Field("table", True, describe="start joint values {q, deg}"),
     "target": Field("table", True, describe="target joint values {q, deg}"),
-    "tf": Field("positive", False, 5.0, describe="final time, s"),
-    "dt": Field("positive", False, 0.002, describe="output step, s"),
-    "sample_time": Field("positive", False, None, describe="sampled law, s (none: continuous)"),
+    "tf": Field("positive", False, 5.0, describe="final time", unit="s"),
+    "dt": Field("positive", False, 0.002, describe="output step", unit="s"),
+    "sample_time": Field("positive", False, None, describe="sampled law's period "
+                                                        "(none: continuous)", unit="s"),
     "reference": Field("table", False, None, describe="[reference] table"),
     "shaper": Field("table", False, None, describe="[shaper] table"),
     "limits": Field("table", False, None, describe="[limits] table"),
     "noise": Field("table", False, None, describe="[noise] table (lqg)"),
 }
 JOINT_VALUES = {
-    "q": Field("list_number", True, describe="joint values (SI; degrees where deg says)"),
+    "q": Field("list_number", True, describe="joint values (degrees where deg says)",
+               unit="rad or m"),
     "deg": Field("list_any", False, [], describe="indices of q given in degrees"),
 }
 REFERENCE = {
     "kind": Field("str", True, choices=("step", "quintic", "scurve"), describe="profile"),
-    "duration": Field("positive", False, None, describe="move time, s (quintic, scurve)"),
+    "duration": Field("positive", False, None, describe="move time (quintic, scurve)",
+                      unit="s"),
 }
 SHAPER = {
     "kind": Field("str", True, choices=("zv", "zvd", "ei"), describe="input shaper"),
     "modes": Field("list_any", False, None, describe="mode indices to cancel (default: lowest)"),
 }
 LIMITS = {
-    "tau": Field("list_nonneg", False, None, describe="input bounds per joint, N m or N"),
-    "rate": Field("list_nonneg", False, None, describe="input rate bounds, N m/s or N/s"),
+    "tau": Field("list_nonneg", False, None, describe="input bounds per joint",
+                 unit="N m or N"),
+    "rate": Field("list_nonneg", False, None, describe="input rate bounds per joint",
+                  unit="N m/s or N/s"),
 }
 NOISE = {
-    "process": Field("list_nonneg", False, None, describe="input disturbance std per joint"),
+    "process": Field("list_nonneg", False, None, describe="input disturbance std per joint",
+                     unit="N m or N"),
     "measurement": Field("list_nonneg", False, None, describe="sensor noise std per sensor "
-                                                              "value"),
+                                                              "value", unit="the sensor's"),
 }
-_APPLIES = {"Q_diag": ("lqi", "lqr", "lqg", "mpc"), "R_diag": ("lqi", "lqr", "lqg", "mpc"),
+# the keys that only some kinds take, and the keys each kind needs
+APPLIES = {"Q_diag": ("lqi", "lqr", "lqg", "mpc"), "R_diag": ("lqi", "lqr", "lqg", "mpc"),
             "horizon": ("mpc",), "stroke_margin": ("mpc",), "solver": ("mpc",),
             "rigid": ("lqi", "lqr"), "Kp": ("pd",), "Kd": ("pd",),
             "gravity_compensation": ("pd",), "sensors": ("lqg",), "noise": ("lqg",)}
-_REQUIRED = {"lqi": ("Q_diag", "R_diag"), "lqr": ("Q_diag", "R_diag"), "pd": ("Kp", "Kd"),
+REQUIRED = {"lqi": ("Q_diag", "R_diag"), "lqr": ("Q_diag", "R_diag"), "pd": ("Kp", "Kd"),
              "lqg": ("Q_diag", "R_diag", "sensors"),
              "mpc": ("Q_diag", "R_diag", "horizon", "sample_time")}
 
@@ -139,11 +150,11 @@ def load_controller(spec):
     raw = read_toml(path, ControllerError)
     clean = validate_table(where, "", raw, CONTROLLER_SCHEMA, ControllerError)
     kind = clean["kind"]
-    for key, kinds in _APPLIES.items():
+    for key, kinds in APPLIES.items():
         if key in raw and kind not in kinds:
             raise ControllerError(f"{where}: key '{key}' does not apply to kind '{kind}' (it "
                                   f"is for {', '.join(kinds)}).")
-    required = _REQUIRED[kind]
+    required = REQUIRED[kind]
     for key in required:
         if clean[key] is None:
             raise ControllerError(f"{where}: missing key '{key}' (kind '{kind}' needs "

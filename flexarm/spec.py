@@ -19,7 +19,8 @@ from .errors import ModelFileError, OverrideError
 from .resources import resolve_file
 
 __all__ = ["Field", "resolve_model_path", "read_model_file", "read_toml", "validate_table",
-           "apply_overrides", "parse_value", "quadrature_needed", "SLENDERNESS"]
+           "apply_overrides", "parse_value", "quadrature_needed", "SLENDERNESS", "TOP", "JOINTS",
+           "RIGID_LINK", "FLEXIBLE_LINK", "MODES", "NAMES", "BODY"]
 
 _LINK = re.compile(r"^link([1-9][0-9]*)$")
 _COMPONENTS = {"x": 0, "y": 1, "z": 2}
@@ -27,7 +28,29 @@ _COMPONENTS = {"x": 0, "y": 1, "z": 2}
 
 @dataclass(frozen=True)
 class Field:
-    """One key of the schema: its kind, whether it is required, and its default."""
+    """One key of the schema: its kind, whether it is required, its default, and its meaning.
+
+    Parameters
+    ----------
+    kind : str
+        The value's type as the validator checks it: ``number``, ``positive``, ``nonneg``,
+        ``int``, ``bool``, ``str``, ``str_or_list``, ``modes``, ``vector3``, ``nonneg3``,
+        ``table`` or ``list_<item>`` (``str``, ``choice``, ``number``, ``nonneg``,
+        ``positive``, ``any``).
+    required : bool
+        Whether the key must be present.
+    default : object
+        The value taken when the key is absent (``None``: absent).
+    choices : tuple
+        The strings a ``str`` (or ``list_choice``, ``str_or_list``) key accepts.
+    describe : str
+        What the key means, for the file-format reference.
+    range : tuple, optional
+        ``(low, high, unit)``: the values the numerics represent (issue 12); outside them the
+        validator refuses the file.
+    unit : str
+        The value's SI unit ("" for a dimensionless or non-numeric key).
+    """
 
     kind: str  # number, positive, nonneg, int, bool, str, vector3, nonneg3, list, table
     required: bool = True
@@ -35,6 +58,7 @@ class Field:
     choices: tuple = ()
     describe: str = ""
     range: tuple = None  # (low, high, unit): the values the numerics represent (issue 12)
+    unit: str = ""
 
 
 _N, _P, _NN = "number", "positive", "nonneg"
@@ -46,77 +70,113 @@ _MASS = (0.0, 1e6, "kg")
 _MODES = (0, 12, "modes")
 
 JOINTS = {
-    "names": Field("list_str"),
-    "types": Field("list_choice", choices=("revolute", "prismatic")),
-    "convention": Field("str_or_list", choices=("standard", "modified")),
-    "alpha_deg": Field("list_number", False),
-    "a": Field("list_number", False),
-    "d": Field("list_number", False),
-    "theta_offset_deg": Field("list_number", False),
-    "damping": Field("list_nonneg", False),
-    "drive_inertia": Field("list_nonneg", False),
-    "tau_max": Field("list_positive", False),  # drive limits: N m (revolute), N (prismatic)
-    "rate_max": Field("list_positive", False),  # rad/s (revolute), m/s (prismatic)
+    "names": Field("list_str", describe="the joints' coordinate names, in chain order"),
+    "types": Field("list_choice", choices=("revolute", "prismatic"),
+                   describe="each joint's type, one per joint"),
+    "convention": Field("str_or_list", choices=("standard", "modified"),
+                        describe="DH convention, for all joints or one per joint"),
+    "alpha_deg": Field("list_number", False, describe="DH twist alpha of each joint", unit="deg"),
+    "a": Field("list_number", False, describe="DH link length a of each joint", unit="m"),
+    "d": Field("list_number", False, describe="DH offset d of each joint (a prismatic joint's "
+                                              "stroke is its coordinate)", unit="m"),
+    "theta_offset_deg": Field("list_number", False, describe="DH angle offset of each joint",
+                              unit="deg"),
+    "damping": Field("list_nonneg", False, describe="viscous joint damping, one per joint",
+                     unit="N m s/rad or N s/m"),
+    "drive_inertia": Field("list_nonneg", False, describe="the drive's reflected inertia (or "
+                                                          "mass) on each joint",
+                           unit="kg m^2 or kg"),
+    "tau_max": Field("list_positive", False, describe="drive input limits, one per joint "
+                                                      "(flexarm optimize uses them)",
+                     unit="N m or N"),
+    "rate_max": Field("list_positive", False, describe="drive input rate limits, one per joint",
+                      unit="N m/s or N/s"),
 }
 
 RIGID_LINK = {
-    "type": Field("str", choices=("rigid", "flexible")),
-    "mass": Field(_NN, range=_MASS),
-    "com": Field("vector3", False, (0.0, 0.0, 0.0)),
-    "inertia": Field("nonneg3", False, (0.0, 0.0, 0.0)),
-    "axis": Field("str", False, "x", choices=("x", "z")),
-    "length": Field(_NN, False, 0.0),
+    "type": Field("str", choices=("rigid", "flexible"), describe="a rigid link"),
+    "mass": Field(_NN, range=_MASS, describe="the link's mass", unit="kg"),
+    "com": Field("vector3", False, (0.0, 0.0, 0.0), describe="mass centre in the link's frame (a prismatic link's "
+                                                   "distal frame)",
+                 unit="m"),
+    "inertia": Field("nonneg3", False, (0.0, 0.0, 0.0),
+                     describe="principal moments of inertia about the frame origin, along the "
+                              "frame's axes", unit="kg m^2"),
+    "axis": Field("str", False, "x", choices=("x", "z"),
+                  describe="the frame axis along which the link reaches the next joint"),
+    "length": Field(_NN, False, 0.0, describe="distance to the next joint along axis", unit="m"),
 }
 
 MODES = {
-    "bending": Field("modes", False, 0, range=_MODES),
-    "torsion": Field("int", False, 0, range=_MODES),
-    "axial": Field("int", False, 0, range=_MODES),
+    "bending": Field("modes", False, 0, range=_MODES,
+                     describe="clamped-free bending modes, one count for both planes or one "
+                              "per plane"),
+    "torsion": Field("int", False, 0, range=_MODES, describe="torsion modes"),
+    "axial": Field("int", False, 0, range=_MODES, describe="axial modes"),
 }
 
 NAMES = {
-    "bending": Field("list_str", False),
-    "rotation": Field("list_str", False),
-    "torsion": Field("str", False),
-    "axial": Field("str", False),
+    "bending": Field("list_str", False, describe="names of the two bending deflection fields "
+                                                 "(default u, v)"),
+    "rotation": Field("list_str", False, describe="names of the two section rotation fields "
+                                                  "(Timoshenko)"),
+    "torsion": Field("str", False, describe="name of the twist field (default phi)"),
+    "axial": Field("str", False, describe="name of the axial displacement field"),
 }
 
 FLEXIBLE_LINK = {
-    "type": Field("str", choices=("rigid", "flexible")),
-    "axis": Field("str", choices=("x", "z")),
-    "length": Field(_P, range=(1e-3, 1e3, "m")),
-    "diameter": Field(_P, False),  # solid round, or a tube's outer
-    "inner_diameter": Field(_P, False),  # a tube
-    "width": Field(_P, False),  # a rectangle: along the first plane
-    "height": Field(_P, False),  # a rectangle: along the second's
-    "E": Field(_P, range=_MODULUS),
-    "G": Field(_P, range=_MODULUS),
-    "density": Field(_P, range=(1.0, 1e5, "kg/m^3")),
-    "structural_damping": Field(_NN, False, 0.0),
-    "theory": Field("str", False, "euler-bernoulli", choices=("euler-bernoulli", "timoshenko")),
-    "shear_factor": Field(_P, False, 0.9),
-    "shear": Field("str", False, "dynamic", choices=("dynamic", "quasi-static")),
-    "rotation": Field("str", False, "small", choices=("small", "finite")),
-    "inside": Field("str", False, "rigid", choices=("rigid", "flexible")),
-    "shortening": Field("bool", False, True),
-    "quadrature": Field("int", False, 8, range=(2, 200, "points")),
-    "modes": Field("table", False, {}),
-    "names": Field("table", False, {}),
+    "type": Field("str", choices=("rigid", "flexible"), describe="a flexible beam"),
+    "axis": Field("str", choices=("x", "z"), describe="the frame axis along the beam's length"),
+    "length": Field(_P, range=(1e-3, 1e3, "m"), describe="the beam's length", unit="m"),
+    "diameter": Field(_P, False, describe="solid round section, or a tube's outer diameter",
+                      unit="m"),
+    "inner_diameter": Field(_P, False, describe="a tube's inner diameter", unit="m"),
+    "width": Field(_P, False, describe="a rectangle's side along the first bending plane's "
+                                       "deflection", unit="m"),
+    "height": Field(_P, False, describe="a rectangle's side along the second plane's", unit="m"),
+    "E": Field(_P, range=_MODULUS, describe="Young's modulus", unit="Pa"),
+    "G": Field(_P, range=_MODULUS, describe="shear modulus", unit="Pa"),
+    "density": Field(_P, range=(1.0, 1e5, "kg/m^3"), describe="material density",
+                     unit="kg/m^3"),
+    "structural_damping": Field(_NN, False, 0.0, describe="stiffness-proportional (Kelvin-Voigt) "
+                                                          "damping coefficient", unit="s"),
+    "theory": Field("str", False, "euler-bernoulli", choices=("euler-bernoulli", "timoshenko"),
+                    describe="beam theory (timoshenko: shear and rotary inertia)"),
+    "shear_factor": Field(_P, False, 0.9, describe="Timoshenko shear correction factor"),
+    "shear": Field("str", False, "dynamic", choices=("dynamic", "quasi-static"),
+                   describe="Timoshenko shear modes dynamic or condensed (stubby links)"),
+    "rotation": Field("str", False, "small", choices=("small", "finite"),
+                      describe="the section rotation matrix: small rotations (eq. 17) or finite"),
+    "inside": Field("str", False, "rigid", choices=("rigid", "flexible"),
+                    describe="a prismatic link's part inside its guide: rigid or flexible"),
+    "shortening": Field("bool", False, True, describe="geometric shortening of the axis by "
+                                                      "bending (foreshortening)"),
+    "quadrature": Field("int", False, 8, range=(2, 200, "points"),
+                        describe="Gauss-Legendre nodes of the energy integrals (at least "
+                                 "2 modes + 4)"),
+    "modes": Field("table", False, {}, describe="the [linkK.modes] table"),
+    "names": Field("table", False, {}, describe="the [linkK.names] table"),
 }
 
 BODY = {
-    "attach": Field("str"),
-    "at": Field("str", False, "tip", choices=("tip", "inner")),
-    "mass": Field(_NN, range=_MASS),
-    "offset": Field("vector3", False, (0.0, 0.0, 0.0), range=(-100.0, 100.0, "m")),
-    "inertia": Field("nonneg3", False),
+    "attach": Field("str", describe="the link the body is fixed to (linkK)"),
+    "at": Field("str", False, "tip", choices=("tip", "inner"),
+                describe="where on the link: its tip or its inner end"),
+    "mass": Field(_NN, range=_MASS, describe="the body's mass", unit="kg"),
+    "offset": Field("vector3", False, (0.0, 0.0, 0.0), range=(-100.0, 100.0, "m"),
+                    describe="mass centre from the attachment point, in the attachment frame "
+                             "(the link's tip or inner frame)",
+                    unit="m"),
+    "inertia": Field("nonneg3", False, describe="principal moments of inertia about the mass "
+                                                "centre (none: a point mass)", unit="kg m^2"),
 }
 
 TOP = {
-    "name": Field("str"),
-    "description": Field("str", False, ""),
-    "gravity": Field(_NN, range=(0.0, 1e3, "m/s^2")),
-    "joints": Field("table"),
+    "name": Field("str", describe="the model's name (what --model and controller files use)"),
+    "description": Field("str", False, "", describe="one line on the arm"),
+    "gravity": Field(_NN, range=(0.0, 1e3, "m/s^2"), describe="gravity along -z of the base "
+                                                               "frame", unit="m/s^2"),
+    "joints": Field("table", describe="the [joints] table"),
 }
 
 _SUBTABLES = {"modes": MODES, "names": NAMES}
