@@ -1,11 +1,11 @@
 """Controller files (TOML): a controller's kind and weights, its task (start, target, tf, dt),
 and optionally its reference, input shaper, drive limits and sample time.
 
-Every key is checked by the schema machinery of the model files (:func:`flexarm.spec.
-validate_table`): an unknown, missing or ill-typed key is one sentence naming the file and
+Every key is checked by the schema machinery of the model files
+(:func:`flexarm.spec.validate_table`): an unknown, missing or ill-typed key is one sentence naming the file and
 the key (:class:`~flexarm.errors.ControllerError`).
 
-.. code-block:: toml
+.. code-block:: text
 
     kind = "lqi"                    # "lqi" | "lqr" | "pd" | "lqg" | "mpc"
     Q_diag = [...]                  # lqi, lqr, lqg, mpc (and horizon, sample_time)
@@ -226,8 +226,21 @@ def _sized(where, key, values, n):
 
 
 def controller_from_spec(model, spec):
-    """The controller a controller file describes, designed on ``model`` (see
-    :func:`_design`); a design error is one sentence that names the file."""
+    """The controller a controller file describes, designed on ``model``: its law, its
+    reference (a step, or the file's smooth move from start to target), shaped when the file
+    says so, with its drive limits and sample time.
+
+    Parameters
+    ----------
+    model : flexarm.Model
+    spec : dict
+        From :func:`flexarm.load_controller`.
+
+    Returns
+    -------
+    flexarm.Controller
+        A design error is one sentence that names the file.
+    """
     from .errors import FlexarmError
 
     try:
@@ -241,20 +254,7 @@ def controller_from_spec(model, spec):
 
 
 def _design(model, spec):
-    """The controller a controller file describes, designed on ``model``: its law, its
-    reference (step, or the file's smooth move from start to target), shaped when the file
-    says so, with its drive limits and sample time.
-
-    Parameters
-    ----------
-    model : flexarm.Model
-    spec : dict
-        From :func:`load_controller`.
-
-    Returns
-    -------
-    flexarm.Controller
-    """
+    """The design of :func:`controller_from_spec`, its errors not yet prefixed with the file."""
     nj, where, kind = model.ntau, spec["path"], spec["kind"]
     if spec.get("model") and spec["model"] != model.name:
         raise ControllerError(f"{where}: it is written for the model {spec['model']!r} (its key "

@@ -37,7 +37,8 @@ WEIGHT_MAX = 1e12  # weights beyond this (relative to the smallest) defeat the R
 
 
 class Controller:
-    """A control law for a model, as CasADi expressions (subclass and write :meth:`law`).
+    """A control law for a model, as CasADi expressions (subclass and write
+    :meth:`~flexarm.Controller.law`).
 
     Parameters
     ----------

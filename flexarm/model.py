@@ -266,7 +266,7 @@ class Model:
         The tip of the last flexible link (its outside part on a prismatic joint): ``u`` is the
         deflection in its first bending plane, ``v`` in its second, ``phi`` its twist, each the
         sum of that field's modal coordinates (modes are 1 at the tip), as in
-        :func:`flexarm.simulate.tip_deformation`. Fields without modes are left out.
+        :func:`flexarm.outputs.tip_deformation`. Fields without modes are left out.
 
         Returns
         -------

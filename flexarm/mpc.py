@@ -1,7 +1,7 @@
 """Linear model-predictive control on the flexible linearisation, as a sampled controller.
 
 Every ``sample_time`` h the controller solves, for the deviations dx = x - x_eq and
-du = u - u_eq from the static equilibrium at the target,
+du = u - u_eq from the static equilibrium at the target, ::
 
     min  sum_{k=1}^{N-1} (dx_k - r_k)' Q (dx_k - r_k) + (dx_N - r_N)' P (dx_N - r_N)
          + sum_{k=0}^{N-1} (du_k - f_k)' R (du_k - f_k)

@@ -14,7 +14,7 @@ Names read the same everywhere (design §7):
   (Timoshenko), c the outer fibre's distance from the neutral axis in that plane.
 
 The canonical tip keys ``u`` (first bending plane), ``v`` (second plane) and ``phi``
-(torsion) of :func:`tip_deformation` are kept for summaries that compare models.
+(torsion) of :func:`flexarm.outputs.tip_deformation` are kept for summaries that compare models.
 """
 
 from functools import cached_property
@@ -111,7 +111,7 @@ class Outputs:
     @cached_property
     def tip_fields(self):
         """{canonical key: the model's field name or None}: how ``u``, ``v``, ``phi`` of
-        :func:`tip_deformation` are called in the model file (e.g. ``{"u": "v2", ...}``)."""
+        :func:`flexarm.outputs.tip_deformation` are called in the model file (e.g. ``{"u": "v2", ...}``)."""
         out = {k: None for k in TIP_KEYS}
         for link in reversed(self.model.chain.links):
             if not link.flexible:
