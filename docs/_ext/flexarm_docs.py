@@ -342,8 +342,9 @@ def modules_page():
 def module_page(name):
     """One module's page: its docstring, then every name of its ``__all__``.
 
-    The module is not declared as an object (several share the name of a function that
-    ``flexarm`` exports, e.g. ``flexarm.check``); its names are, as ``flexarm.<module>.<name>``.
+    The module is declared (a target of ``:mod:``) unless ``flexarm`` exports an object of the
+    same name (``flexarm.check`` is the function; link its module's page with ``:doc:``);
+    its names are declared as ``flexarm.<module>.<name>``.
 
     Parameters
     ----------
@@ -363,8 +364,11 @@ def module_page(name):
         attribute_docs = ModuleAnalyzer.for_module(full).find_attr_docs()
     except ImportError:  # the test extra has no Sphinx: every constant as a bare name
         attribute_docs = {}
-    out = [_section(f"``{full}``", "="), f".. automodule:: {full}", "   :no-index:", "",
-           f".. currentmodule:: {full}", ""]
+    # declared as a module (a target of :mod:) unless flexarm exports an object of its name
+    shadowed = not inspect.ismodule(getattr(flexarm, name, None))
+    out = [_section(f"``{full}``", "="), f".. automodule:: {full}"]
+    out += ["   :no-index:", ""] if shadowed else [""]
+    out += [f".. currentmodule:: {full}", ""]
     for item in getattr(module, "__all__", []):
         obj = getattr(module, item)
         if inspect.isclass(obj) and issubclass(obj, BaseException):
