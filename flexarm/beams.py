@@ -73,6 +73,8 @@ class BendingModes:
 
     @property
     def betas(self):
+        """The roots beta_k of 1 + cos(beta) cosh(beta) = 0, one per mode (the k-th mode's
+        eigenfunction varies as beta_k xi)."""
         return clamped_free_roots(self.n)
 
     def __call__(self, xi, derivative=0):
@@ -93,6 +95,7 @@ class SineModes:
 
     @property
     def wavenumbers(self):
+        """(2k - 1) pi / 2, k = 1..n: the clamped-free sine shapes' wavenumbers in xi."""
         return (2 * np.arange(1, self.n + 1) - 1) * np.pi / 2
 
     def __call__(self, xi, derivative=0):

@@ -60,13 +60,17 @@ class Parameters:
         return symbol
 
     def add_vector(self, name, values):
+        """Add a 3-vector as three parameters ``name.x``, ``name.y``, ``name.z``; returns
+        their symbols."""
         return tuple(self.add(f"{name}.{c}", v) for c, v in zip("xyz", values))
 
     @property
     def vector(self):
+        """All parameter symbols as one CasADi column, in the order they were added."""
         return ca.vertcat(*self.symbols)
 
     def value_vector(self):
+        """The parameters' values, a numpy array in the order of :attr:`vector`."""
         return np.array(self.values)
 
 
@@ -147,9 +151,12 @@ class Segment:
 
     @property
     def n(self):
+        """The segment's number of modal coordinates."""
         return sum(s.n for s, _, _ in self.shapes)
 
     def coordinate_names(self):
+        """Names of the segment's modal coordinates: the field's name (``[linkK.names]``)
+        followed by the mode number, e.g. ``u1``, ``u2``."""
         names = []
         for shapes, kind, plane in self.shapes:
             key = {"bend": "bending", "rot": "rotation"}.get(kind, kind)
@@ -347,6 +354,8 @@ class Link:
 
     @property
     def axis_matrix(self):
+        """The 3x3 matrix that turns beam-canonical axes (neutral axis along x, eq. 6) into
+        the link frame's, for the link's ``axis``."""
         return _AXIS[self.axis]
 
 
@@ -488,10 +497,12 @@ class Chain:
     # ------------------------------------------------------------------ kinematics
     @property
     def nq(self):
+        """The number of generalised coordinates (joints and modal coordinates)."""
         return len(self.coordinates)
 
     @property
     def njoints(self):
+        """The number of joints."""
         return len(self.joints)
 
     @property
@@ -533,6 +544,9 @@ class Chain:
         return out
 
     def distal_frame(self, q, base, link):
+        """The frame at the link's far end, given its joint frame ``base`` (4x4): the tip
+        section of a flexible link, the next joint's place on a rigid one (its slid length
+        along z on a prismatic one)."""
         if link.flexible:
             return self.segment_frame(q, base, link, link.segments[0], 1.0)
         T = ca.SX.eye(4)

@@ -69,6 +69,7 @@ class CheckReport:
 
     @property
     def passed(self):
+        """Whether every check passed (those that do not apply pass)."""
         return all(c.passed for c in self.checks)
 
     def to_dict(self):

@@ -108,7 +108,7 @@ RIGID_LINK = {
 }
 
 MODES = {
-    "bending": Field("modes", False, 0, range=_MODES,
+    "bending": Field("modes", False, [0, 0], range=_MODES,
                      describe="clamped-free bending modes, one count for both planes or one "
                               "per plane"),
     "torsion": Field("int", False, 0, range=_MODES, describe="torsion modes"),

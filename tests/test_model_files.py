@@ -95,3 +95,13 @@ def test_stroke_and_state_checks(spherical):
         spherical.frame(q)
     with pytest.raises(StateError, match="must have 9 entries"):
         spherical.frame(np.zeros(3))
+
+
+def test_a_flexible_link_without_bending_modes_loads(tmp_path):
+    """[linkK.modes] may leave out ``bending`` (the schema's default, no bending modes):
+    the quadrature check used to take max() of the integer default and raise TypeError."""
+    text = re.sub(r"\[link3\.modes\]\n(.*\n)*?\n", "[link3.modes]\ntorsion = 2\n\n", BASE,
+                  count=1)
+    assert "bending = " not in text.split("[link3.modes]")[1].split("[")[0]
+    model = load_model(write(tmp_path, text))
+    assert model.coordinates == ["theta1", "theta2", "r", "phi1", "phi2"]
