@@ -6,7 +6,8 @@
     python3 run.py docs    # the Sphinx site, tutorials executed, into docs/_build/html
 
 It creates a local virtual environment in .venv (once), installs flexarm into it with its test
-extra (and, for docs, its docs extra), and runs the job there. Any further arguments go to the job (pytest or the script).
+extra (and, for docs, its docs extra), and runs the job there. Any further arguments go to the
+job (pytest, the script or sphinx-build).
 """
 
 import hashlib

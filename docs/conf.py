@@ -4,7 +4,6 @@ Warnings are errors (``-W``): a missing docstring, a broken cross-reference or a
 fails stops the build and names the file and the object.
 """
 
-import os
 import sys
 from pathlib import Path
 

@@ -2,8 +2,8 @@
 and optionally its reference, input shaper, drive limits and sample time.
 
 Every key is checked by the schema machinery of the model files
-(:func:`flexarm.spec.validate_table`): an unknown, missing or ill-typed key is one sentence naming the file and
-the key (:class:`~flexarm.errors.ControllerError`).
+(:func:`flexarm.spec.validate_table`): an unknown, missing or ill-typed key is one sentence
+naming the file and the key (:class:`~flexarm.errors.ControllerError`).
 
 .. code-block:: text
 

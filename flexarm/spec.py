@@ -96,8 +96,8 @@ JOINTS = {
 RIGID_LINK = {
     "type": Field("str", choices=("rigid", "flexible"), describe="a rigid link"),
     "mass": Field(_NN, range=_MASS, describe="the link's mass", unit="kg"),
-    "com": Field("vector3", False, (0.0, 0.0, 0.0), describe="mass centre in the link's frame (a prismatic link's "
-                                                   "distal frame)",
+    "com": Field("vector3", False, (0.0, 0.0, 0.0),
+                 describe="mass centre in the link's frame (a prismatic link's distal frame)",
                  unit="m"),
     "inertia": Field("nonneg3", False, (0.0, 0.0, 0.0),
                      describe="principal moments of inertia about the frame origin, along the "

@@ -23,8 +23,9 @@ import flexarm
 from flexarm import controller_files, spec
 from flexarm.cli import build_parser
 
-__all__ = ["API_GROUPS", "MODULES", "UNGROUPED", "api_page", "model_files_page", "controller_files_page",
-           "cli_page", "modules_page", "module_page", "model_tables", "controller_tables", "write_pages"]
+__all__ = ["API_GROUPS", "MODULES", "UNGROUPED", "api_page", "model_files_page",
+           "controller_files_page", "cli_page", "modules_page", "module_page", "model_tables",
+           "controller_tables", "write_pages"]
 
 #: The API reference's stages: (title, one line on the stage, names of ``flexarm.__all__``).
 #: A name added to ``__all__`` must be placed in one of them (``tests/test_docs.py``).

@@ -23,7 +23,6 @@ controller files: ``flexarm compare --controller lqi_saturated --controller lqi_
 # The model and the task
 # ----------------------
 import matplotlib.pyplot as plt
-import numpy as np
 
 import flexarm
 
