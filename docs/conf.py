@@ -4,14 +4,17 @@ Warnings are errors (``-W``): a missing docstring, a broken cross-reference or a
 fails stops the build and names the file and the object.
 """
 
+import inspect
 import sys
 from pathlib import Path
 
 import matplotlib
+from sphinx.util import logging
 
 matplotlib.use("Agg")  # the tutorials draw off-screen
 
 HERE = Path(__file__).resolve().parent
+_LOG = logging.getLogger("flexarm.docs")
 sys.path.insert(0, str(HERE / "_ext"))
 
 import flexarm  # noqa: E402  (after the path and backend)
@@ -45,6 +48,8 @@ html_static_path = []
 autosummary_generate = True
 autosummary_imported_members = True
 autodoc_typehints = "none"
+# undocumented members are listed too, so that _require_docstring sees (and refuses) them
+autodoc_default_options = {"undoc-members": True}
 numpydoc_show_class_members = False  # autosummary lists them; numpydoc would repeat them
 numpydoc_class_members_toctree = False
 numpydoc_validation_checks = set()  # tests/test_docs.py checks that every public name has one
@@ -105,6 +110,22 @@ def _escape_bars(app, what, name, obj, options, lines):
                              for k, p in enumerate(parts))
 
 
+def _require_docstring(app, what, name, obj, options, lines):
+    """A public module, class, function, method or property without a docstring is a
+    warning (an error under ``-W``) naming its file and the object."""
+    if what not in ("module", "class", "exception", "function", "method", "property") \
+            or name.rsplit(".", 1)[-1].startswith("_") or any(line.strip() for line in lines):
+        return
+    target = getattr(obj, "fget", obj)
+    try:
+        where = f"{inspect.getsourcefile(target)}:{inspect.getsourcelines(target)[1]}"
+    except (TypeError, OSError):
+        where = None
+    _LOG.warning(f"{name} has no docstring", location=where)
+
+
 def setup(app):
-    """Connect the docstring filter (:func:`_escape_bars`)."""
-    app.connect("autodoc-process-docstring", _escape_bars)
+    """Connect the docstring checks (:func:`_require_docstring`, :func:`_escape_bars`)."""
+    # before numpydoc (priority 500), which adds lines of its own
+    app.connect("autodoc-process-docstring", _require_docstring, priority=100)
+    app.connect("autodoc-process-docstring", _escape_bars, priority=100)

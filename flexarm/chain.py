@@ -76,6 +76,9 @@ class Parameters:
 
 @dataclass
 class Joint:
+    """One joint of the chain: its DH parameters (``alpha``, ``a``, ``d``, ``theta_offset``,
+    in rad and m), its convention and type, and its damping and drive inertia (symbols)."""
+
     name: str
     type: str  # "revolute" | "prismatic"
     convention: str  # "standard" | "modified"
@@ -309,6 +312,9 @@ class Section:
 
 @dataclass
 class Link:
+    """One link: rigid (a lumped body) or flexible (a beam of one section made of segments,
+    each with its assumed modes), with its axis, length and whether its joint is prismatic."""
+
     name: str
     index: int  # 0-based position in the chain; also its joint's index
     flexible: bool
@@ -361,6 +367,9 @@ class Link:
 
 @dataclass
 class Body:
+    """A body attached to a link's tip or inner end: its mass, the offset of its mass centre
+    and, unless a point mass, its inertia about the mass centre."""
+
     name: str
     link: int
     at: str  # "tip" | "inner"
@@ -582,10 +591,12 @@ class Chain:
 
     @cached_property
     def q_symbol(self):
+        """The CasADi column of generalised coordinates the chain's expressions use."""
         return ca.SX.sym("q", self.nq)
 
     @cached_property
     def frames_function(self):
+        """CasADi Function q -> every named frame (4x4 in {0}), outputs named as the frames."""
         q = self.q_symbol
         frames = self.frames(q)
         names = list(frames)

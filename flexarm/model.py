@@ -72,6 +72,9 @@ class Model:
 
     @cached_property
     def dynamics(self):
+        """The model's equations as CasADi Functions (:class:`flexarm.lagrange.Dynamics`:
+        ``explicit``, ``mass_matrix``, ``energy``, ``parametric`` with the parameters as an
+        input), derived on first use and shared by models that differ only in values."""
         if self._derived is None:
             self._derived = derive(self.chain)
         return Dynamics(self._derived, self.chain.params.value_vector())

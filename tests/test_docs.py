@@ -8,6 +8,8 @@ reference with ``flexarm.__all__`` and the package's modules. None of this build
 """
 
 import copy
+import dataclasses
+import functools
 import importlib
 import inspect
 import pkgutil
@@ -31,13 +33,25 @@ import flexarm_docs  # noqa: E402
 
 # ------------------------------------------------------------------ docstrings
 def _public_members(cls):
-    """Public methods and properties a class defines itself."""
+    """Public methods and (cached) properties a class defines itself."""
     for name, value in vars(cls).items():
         if name.startswith("_"):
             continue
-        if isinstance(value, property) or inspect.isfunction(value) \
-                or isinstance(value, (staticmethod, classmethod)):
-            yield name, getattr(cls, name) if not isinstance(value, property) else value
+        if isinstance(value, (property, functools.cached_property)):
+            yield name, value
+        elif inspect.isfunction(value) or isinstance(value, (staticmethod, classmethod)):
+            yield name, getattr(cls, name)
+
+
+def _doc(obj):
+    """An object's docstring as autodoc shows it: a dataclass's generated signature
+    (``Name(field: type, ...)``) and a bare property are none."""
+    if isinstance(obj, (property, functools.cached_property)):
+        return obj.__doc__
+    doc = inspect.getdoc(obj)
+    if inspect.isclass(obj) and doc and doc.startswith(obj.__name__ + "("):
+        return None
+    return doc
 
 
 def missing_docstrings(modules):
@@ -53,12 +67,11 @@ def missing_docstrings(modules):
             if not (inspect.isclass(obj) or inspect.isfunction(obj)) \
                     or obj.__module__ != module.__name__:
                 continue
-            if not inspect.getdoc(obj):
+            if not _doc(obj):
                 missing.append(f"{module.__name__}.{name}")
             if inspect.isclass(obj):
                 for member, value in _public_members(obj):
-                    doc = value.__doc__ if isinstance(value, property) else inspect.getdoc(value)
-                    if not doc:
+                    if not _doc(value):
                         missing.append(f"{module.__name__}.{name}.{member}")
     return missing
 
@@ -89,10 +102,20 @@ def test_an_undocumented_name_is_found():
         def value(self):
             return 1
 
-    for obj in (bare, Thing):
+        @functools.cached_property
+        def cached(self):
+            return 2
+
+    @dataclasses.dataclass
+    class Record:
+        size: int
+
+    for obj in (bare, Thing, Record):
         obj.__module__ = "fake"
-    fake.bare, fake.Thing, fake.__all__ = bare, Thing, ["bare", "Thing"]
-    assert missing_docstrings([fake]) == ["fake.bare", "fake.Thing.method", "fake.Thing.value"]
+    fake.bare, fake.Thing, fake.Record = bare, Thing, Record
+    fake.__all__ = ["bare", "Thing", "Record"]
+    assert missing_docstrings([fake]) == ["fake.bare", "fake.Thing.method", "fake.Thing.value",
+                                          "fake.Thing.cached", "fake.Record"]
 
 
 # ------------------------------------------------------------------ API reference
