@@ -43,6 +43,7 @@ templates_path = ["_templates"]
 html_theme = "furo"
 html_title = f"flexarm {release}"
 html_static_path = []
+smartquotes_action = "qe"  # quotes and ellipses; "--flag" stays two hyphens
 
 # API reference: a page per public name, generated from its docstring
 autosummary_generate = True

@@ -59,20 +59,19 @@ for name, ctrl in controllers.items():
 # residual vibration is measured after the move (1.5 s).
 result = flexarm.compare(arm, controllers, tf=3.0, move_time=T, limits=LIMITS,
                          start="equilibrium", plots=False)
-COLUMNS = [("peak_tip_u_m", "peak u mm", 1e3), ("residual_tip_u_m", "resid. u mm", 1e3),
-           ("residual_tip_v_m", "resid. v mm", 1e3), ("settling_u_s", "settle u s", 1.0),
-           ("peak_tau_theta1_N_m", "peak tau1 N m", 1.0),
-           ("saturated_theta1_s", "saturated1 s", 1.0)]
+COLUMNS = [("peak_tip_u_m", "peak u mm", 1e3), ("residual_tip_u_m", "resid u mm", 1e3),
+           ("residual_tip_v_m", "resid v mm", 1e3), ("settling_u_s", "settle u s", 1.0),
+           ("peak_tau_theta1_N_m", "tau1 N m", 1.0), ("saturated_theta1_s", "sat1 s", 1.0)]
 
 
 def cell(value, scale):
     return "-" if value is None or value != value else f"{scale * value:.3g}"
 
 
-print(f"{'controller':18s} {'status':13s}" + "".join(f"{h:>14s}" for _, h, _ in COLUMNS))
+print(f"{'controller':18s} {'status':12s}" + "".join(f"{h:>11s}" for _, h, _ in COLUMNS))
 for row in result["rows"]:
-    print(f"{row['controller']:18s} {row['status']:13s}"
-          + "".join(f"{cell(row[k], s):>14s}" for k, _, s in COLUMNS))
+    print(f"{row['controller']:18s} {row['status']:12s}"
+          + "".join(f"{cell(row[k], s):>11s}" for k, _, s in COLUMNS))
 for row in result["rows"]:
     if row["status"] != "ok":
         print(f"{row['controller']}: {row['message']}")
@@ -81,14 +80,19 @@ for row in result["rows"]:
 # The step is no usable manoeuvre on these drives: saturated from its first instant, it
 # drives the prismatic joint out of its stroke within half a second, which ends the run
 # (``status`` ``"stroke_limit"``, the crossing located to 1e-6 s; its metrics are left
-# empty). The smooth references stay well within the limits; here the PD and the LQG (whose
-# filter sees the rod's root strain) leave the least residual vibration after the move.
+# empty). The smooth references stay well within the limits. Shaping adds little here: a
+# 1.5-s quintic is already slow next to the rod's lowest mode (about 9 Hz), and what rings
+# after it is the LQI's own closed-loop response; the PD and the LQG (whose filter sees the
+# rod's root strain) leave the least residual vibration after the move.
 
 # %%
-# The tip's bending deflection in the first plane: the saturated step excites the rod
-# most; the smooth and shaped references leave far less vibration after the move.
+# The runs that ended ok: the tip's bending deflection in the first plane and the first
+# joint's input. All four stay far from the 40 N m limit; they differ in how the rod rings
+# after the move (the dotted line).
 fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5), layout="constrained")
 for name, res in result["results"].items():
+    if res.status != "ok":
+        continue
     axes[0].plot(res.t, 1e3 * res.tip["u"], label=name, lw=1)
     axes[1].plot(res.t, res.tau[:, 0], label=name, lw=1)
 axes[0].set_ylabel("tip u [mm]")
