@@ -81,9 +81,9 @@ for row in result["rows"]:
 # drives the prismatic joint out of its stroke within half a second, which ends the run
 # (``status`` ``"stroke_limit"``, the crossing located to 1e-6 s; its metrics are left
 # empty). The smooth references stay well within the limits. Shaping adds little here: a
-# 1.5-s quintic is already slow next to the rod's lowest mode (about 9 Hz), and what rings
-# after it is the LQI's own closed-loop response; the PD and the LQG (whose filter sees the
-# rod's root strain) leave the least residual vibration after the move.
+# 1.5-s quintic is already slow next to the rod's lowest mode (about 9 Hz). The PD and the
+# LQG (whose filter sees the rod's root strain) leave the least residual vibration after the
+# move.
 
 # %%
 # The runs that ended ok: the tip's bending deflection in the first plane and the first
