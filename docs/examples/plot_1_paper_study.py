@@ -66,8 +66,8 @@ axes[-1].set_xlabel("t [s]")
 fig.suptitle("Tip deformation during the PTP, payload centred and offset")
 
 # %%
-# The joints follow the LQI's step response; the flexible rod barely changes them, which is
-# why the paper's rigid design works on the flexible arm.
+# The joints follow the LQI's step response, centred and offset alike (their histories
+# differ by less than 1 % of the move).
 fig, axes = plt.subplots(1, 3, figsize=(9, 3), layout="constrained")
 for label, res in runs.items():
     for j, ax in enumerate(axes):
@@ -76,6 +76,8 @@ for label, res in runs.items():
 axes[0].legend()
 for ax in axes:
     ax.set_xlabel("t [s]")
+difference = np.abs(runs["centred"].q[:, :3] - runs["offset"].q[:, :3]).max(axis=0)
+print("largest joint difference, centred - offset:", np.round(difference, 4))
 
 # %%
 # The twist at rest: the static equilibrium at the target

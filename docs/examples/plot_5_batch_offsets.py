@@ -53,7 +53,11 @@ again = flexarm.sweep("spherical_rrp", "lqi_paper", cases, out, workers=2, tf=2.
 print(f"again: {time.perf_counter() - t0:.1f} s")
 
 # %%
-# The twist grows with the payload's offset: the peak tip twist over the grid.
+# The peak tip twist over the grid: next to nothing with the payload centred, and tens of
+# milliradians with it offset, by an amount that depends on the offset's direction as well
+# as its size.
+for case, row in zip(cases, rows):
+    print(case, f"peak twist {1e3 * row['peak_tip_phi_rad']:.2f} mrad")
 xs = sorted({c["payload.offset.x"] for c in cases})
 ys = sorted({c["payload.offset.y"] for c in cases})
 peak = np.full((len(ys), len(xs)), np.nan)
