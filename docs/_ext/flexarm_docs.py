@@ -5,7 +5,9 @@
 - ``generated/model_files.rst`` and ``generated/controller_files.rst``: every table and key of
   the schema that validates model files (:mod:`flexarm.spec`) and controller files
   (:mod:`flexarm.controller_files`), with its type, unit, default and meaning;
-- ``generated/cli.rst``: every subcommand and flag of :func:`flexarm.cli.build_parser`.
+- ``generated/cli.rst``: every subcommand and flag of :func:`flexarm.cli.build_parser`;
+- ``generated/modules.rst`` and ``generated/modules/flexarm.<module>.rst``: a page per module
+  of :data:`MODULES`, listing its ``__all__``.
 
 The functions return reStructuredText and import nothing from Sphinx, so ``tests/test_docs.py``
 compares them with the schema, the parser and ``__all__`` without building the site.
