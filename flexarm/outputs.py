@@ -14,7 +14,8 @@ Names read the same everywhere (design §7):
   (Timoshenko), c the outer fibre's distance from the neutral axis in that plane.
 
 The canonical tip keys ``u`` (first bending plane), ``v`` (second plane) and ``phi``
-(torsion) of :func:`flexarm.outputs.tip_deformation` are kept for summaries that compare models.
+(torsion) of :func:`flexarm.outputs.tip_deformation` are kept for summaries that compare
+models.
 """
 
 from functools import cached_property
