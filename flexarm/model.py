@@ -72,6 +72,9 @@ class Model:
 
     @cached_property
     def dynamics(self):
+        """The model's equations as CasADi Functions (:class:`flexarm.lagrange.Dynamics`:
+        ``explicit``, ``mass_matrix``, ``energy``, ``parametric`` with the parameters as an
+        input), derived on first use and shared by models that differ only in values."""
         if self._derived is None:
             self._derived = derive(self.chain)
         return Dynamics(self._derived, self.chain.params.value_vector())
@@ -266,7 +269,7 @@ class Model:
         The tip of the last flexible link (its outside part on a prismatic joint): ``u`` is the
         deflection in its first bending plane, ``v`` in its second, ``phi`` its twist, each the
         sum of that field's modal coordinates (modes are 1 at the tip), as in
-        :func:`flexarm.simulate.tip_deformation`. Fields without modes are left out.
+        :func:`flexarm.outputs.tip_deformation`. Fields without modes are left out.
 
         Returns
         -------
