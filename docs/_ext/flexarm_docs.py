@@ -65,8 +65,8 @@ MODULES = [
     ("The method", ["transforms", "beams", "spec", "chain", "energies", "lagrange", "codegen"]),
     ("The model and its linearisation", ["model", "outputs", "linearize", "check"]),
     ("Control", ["controllers", "references", "controller_files", "mpc"]),
-    ("Simulation and studies", ["simulate", "ptp", "compare", "sweep", "optimize", "verify",
-                                "optimal_ptp", "paper"]),
+    ("Simulation and studies", ["simulate", "metrics", "ptp", "compare", "sweep", "optimize",
+                                "verify", "optimal_ptp", "paper"]),
     ("Files, figures and the command line", ["io", "resources", "plots", "interrupts",
                                              "errors", "cli"]),
 ]
