@@ -2,11 +2,9 @@
 
 Every controller runs the same task (start, target, tf, dt: the first controller file's, or
 ``task``) on the same model. Each row gives, for the tip's u, v and phi, the peak, the RMS,
-the settling time (after which the field stays within 2 % of its largest departure from its
-start value, about the static equilibrium at the target) and the residual vibration after
-the move (the largest distance from that equilibrium after ``move_time``, as
-:func:`flexarm.verify.residual_amplitudes`), and for each joint the peak and RMS input and
-the time the drive saturated.
+the settling time and the residual vibration after the move as :func:`flexarm.metrics.tip_summary`
+defines them (about the static equilibrium at the target, the same numbers as a sweep's), and
+for each joint the peak and RMS input and the time the drive saturated.
 """
 
 import csv
