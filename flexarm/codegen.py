@@ -18,12 +18,11 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compile_function", "cache_dir", "compiler", "last_library"]
+__all__ = ["compile_function", "cache_dir", "compiler"]
 
 FLAGS = ["-O1", "-fPIC", "-shared"]
-_SCHEME = 2  # bump when the generated code changes for the same Function
+_SCHEME = 3  # bump when the generated code changes for the same Function
 _warned = set()
-_libraries = {}  # Function name -> the library it was last loaded from
 
 
 def _say(key, message):
@@ -44,49 +43,44 @@ def compiler():
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def _jacobian(fun):
-    """``fun``'s Jacobian under CasADi's naming (found by ``external``), with common
-    subexpressions eliminated: about half the operations of ``fun.jacobian()`` here."""
-    ins = fun.sx_in()
-    outs = fun.call(ins)
-    nominal = [ca.SX.sym(f"out_{n}", o.sparsity()) for n, o in zip(fun.name_out(), outs)]
-    blocks, names = [], []
-    for o, oname in zip(outs, fun.name_out()):
-        for i, iname in zip(ins, fun.name_in()):
-            blocks.append(ca.jacobian(o, i))
-            names.append(f"jac_{oname}_{iname}")
-    return ca.Function(f"jac_{fun.name()}", ins + nominal, blocks,
-                       fun.name_in() + [f"out_{n}" for n in fun.name_out()], names, {"cse": True})
-
-
-def compile_function(fun, with_jacobian=False, stats=None):
-    """Return ``fun`` compiled to C (and its Jacobian, for integrators), or ``fun`` itself.
+def compile_function(fun, companions=(), options=None, stats=None):
+    """Return ``fun`` compiled to C, loaded once as a CasADi external, or ``fun`` itself.
 
     Parameters
     ----------
     fun : casadi.Function
         An SX Function.
-    with_jacobian : bool
-        Also compile ``fun.jacobian()``, which CasADi's integrators call for Newton steps.
+    companions : sequence of casadi.Function, optional
+        SX Functions compiled into the same library, e.g. ``jac_<name>`` (CasADi's naming),
+        which the external then uses for its Jacobian instead of differences.
+    options : dict, optional
+        Options of the loaded external (``enable_fd``, ``is_diff_in``, ...).
     stats : dict, optional
-        Filled with ``compile_s`` (0 when the cache had it) and ``cached`` (bool).
+        Filled with ``compile_s`` (0 when the cache had it), ``cached`` and ``compiled``
+        (bool) and ``library`` (its path, or None).
+
+    Returns
+    -------
+    casadi.Function
+        The external (``fun`` on CasADi's virtual machine without a compiler).
     """
     stats = {} if stats is None else stats
-    stats.update(compile_s=0.0, cached=False, compiled=False)
+    stats.update(compile_s=0.0, cached=False, compiled=False, library=None)
+    options = dict(options or {})
     cc = compiler()
     if cc is None:
         _say("nocc", "no C compiler found (or FLEXARM_CODEGEN=0): running on CasADi's virtual "
                      "machine, slower but the same numbers.")
         return fun
     key = hashlib.sha256()
-    key.update(fun.serialize().encode())
-    key.update(repr((_SCHEME, FLAGS, with_jacobian, ca.__version__, cc)).encode())
+    for f in (fun, *companions):
+        key.update(f.serialize().encode())
+    key.update(repr((_SCHEME, FLAGS, ca.__version__, cc)).encode())
     name = fun.name()
     lib = cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
     if lib.exists():
-        stats.update(cached=True, compiled=True)
-        _libraries[name] = str(lib)
-        return ca.external(name, str(lib))
+        stats.update(cached=True, compiled=True, library=str(lib))
+        return ca.external(name, str(lib), options)
     lib.parent.mkdir(parents=True, exist_ok=True)
     _say(f"compile-{lib.name}", f"compiling {name} to C once (cached in {lib.parent}).")
     start = time.perf_counter()
@@ -94,8 +88,8 @@ def compile_function(fun, with_jacobian=False, stats=None):
         src = Path(tmp) / f"{name}.c"
         gen = ca.CodeGenerator(src.name, {"with_header": False})
         gen.add(fun)
-        if with_jacobian:
-            gen.add(_jacobian(fun))
+        for f in companions:
+            gen.add(f)
         gen.generate(tmp + os.sep)
         out = Path(tmp) / "lib.so"
         try:
@@ -109,11 +103,5 @@ def compile_function(fun, with_jacobian=False, stats=None):
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
         shutil.copyfile(out, tmp_lib)
         os.replace(tmp_lib, lib)
-    stats.update(compile_s=time.perf_counter() - start, compiled=True)
-    _libraries[name] = str(lib)
-    return ca.external(name, str(lib))
-
-
-def last_library(name):
-    """Path of the compiled library a Function of this name was loaded from."""
-    return _libraries[name]
+    stats.update(compile_s=time.perf_counter() - start, compiled=True, library=str(lib))
+    return ca.external(name, str(lib), options)

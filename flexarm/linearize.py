@@ -18,34 +18,13 @@ def reduced_dynamics(model, rigid):
 
     The rigid sub-model has the modal coordinates, their rates and accelerations held at
     zero: M_jj(q_j, 0) qdd_j = rhs_j(q_j, 0, 0, tau) (the joint rows), the paper's model for
-    the controller design. Returns (f, lin): f(x, tau) -> xdot and lin(x, tau) -> (xdot, A, B).
+    the controller design (:meth:`flexarm.equations.Equations.rigid_submodel`). Returns
+    (f, lin): f(x, tau) -> xdot and lin(x, tau) -> (xdot, A, B).
     """
-    key = ("reduced", rigid)
-    cache = model.dynamics.cache
-    if key not in cache:
-        s = model.dynamics.symbols
-        q, qd, tau, p = s["q"], s["qd"], s["tau"], s["p"]
-        M, rhs = s["M"], s["rhs"]
-        if rigid:
-            nj = model.ntau
-            fi = model.flexible_index
-            zeros = ca.DM.zeros(2 * len(fi))
-            modal = ca.vertcat(*[q[i] for i in fi], *[qd[i] for i in fi])
-            M = ca.substitute(M[:nj, :nj], modal, zeros)
-            rhs = ca.substitute(rhs[:nj], modal, zeros)
-            x = ca.vertcat(q[:nj], qd[:nj])
-            xdot = ca.vertcat(qd[:nj], ca.solve(M, rhs))
-        else:
-            x = ca.vertcat(q, qd)
-            xdot = ca.vertcat(qd, ca.solve(M, rhs))
-        f = ca.Function("rigid_ode" if rigid else "flexible_ode", [x, tau, p], [xdot],
-                        ["x", "tau", "p"], ["xdot"])
-        lin = ca.Function("lin", [x, tau, p], [xdot, ca.jacobian(xdot, x), ca.jacobian(xdot, tau)],
-                          ["x", "tau", "p"], ["xdot", "A", "B"])
-        cache[key] = (f, lin)
-    f, lin = cache[key]
+    eq = model.equations
+    fun = eq.rigid_submodel() if rigid else eq.flexible_linearization()
     values = model.dynamics.parameter_values
-    return (lambda x, tau: f(x, tau, values)), (lambda x, tau: lin(x, tau, values))
+    return (lambda x, tau: fun(x, tau, values)[0]), (lambda x, tau: fun(x, tau, values))
 
 
 def static_input(model, q, rigid=False):

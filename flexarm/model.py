@@ -50,7 +50,10 @@ class Model:
         Number of generalised coordinates.
     dynamics : flexarm.lagrange.Dynamics
         The CasADi Functions (``mass_matrix``, ``explicit``, ``ode``, ``implicit``,
-        ``energy``...).
+        ``energy``...) with the parameter values bound.
+    equations : flexarm.equations.Equations
+        The equations with the parameters symbolic and everything compiled from them
+        (shared by every model of the same structure).
     """
 
     def __init__(self, chain, raw=None, path=None, overrides=None, spec=None, derived=None):
@@ -75,6 +78,11 @@ class Model:
         if self._derived is None:
             self._derived = derive(self.chain)
         return Dynamics(self._derived, self.chain.params.value_vector())
+
+    @property
+    def equations(self):
+        """The structure's :class:`~flexarm.equations.Equations` (derived on first use)."""
+        return self.dynamics.equations
 
     def with_overrides(self, overrides):
         """The same model file with more overrides. When only parameter values change (masses,

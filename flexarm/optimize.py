@@ -23,7 +23,6 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .codegen import compile_function
 from .errors import OptimizationError
 from .io import atomic_path
 from .linearize import static_input
@@ -704,25 +703,9 @@ COMPILE_FROM_POINTS = 100
 
 
 def _point_derivatives(m, compiled):
-    """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit equations, as SX
-    Functions of (z, mu, p) with common subexpressions eliminated (compiled if asked and a
-    compiler exists; one library per model structure, every parameter value shares it)."""
-    cache = m.dynamics.cache
-    key = ("point_derivatives", compiled)
-    if key in cache:
-        return cache[key]
-    s = m.dynamics.symbols
-    n = m.nq
-    z = ca.vertcat(s["q"], s["qd"], s["qdd"], s["tau"])
-    r = m.dynamics.parametric["implicit"](s["q"], s["qd"], s["qdd"], s["tau"], s["p"])
-    mu = ca.SX.sym("mu", n)
-    H = ca.hessian(ca.dot(mu, r), z)[0]
-    jac = ca.Function(f"{m.name}_point_jac", [z, s["p"]], [ca.jacobian(r, z)], ["z", "p"],
-                      ["J"], {"cse": True})
-    hess = ca.Function(f"{m.name}_point_hess", [z, mu, s["p"]], [ca.tril2symm(ca.tril(H))],
-                       ["z", "mu", "p"], ["H"], {"cse": True})
-    cache[key] = (compile_function(jac), compile_function(hess)) if compiled else (jac, hess)
-    return cache[key]
+    """Per-point Jacobian and Hessian of the implicit equations
+    (:meth:`flexarm.equations.Equations.point_derivatives`)."""
+    return m.equations.point_derivatives(compiled)
 
 
 def _pointwise_derivatives(opti, heavy):

@@ -31,18 +31,24 @@ import casadi as ca
 import numpy as np
 
 from .controllers import CallableController, as_controller, tracking
+from .equations import JACOBIANS
 from .errors import ControllerError, SimulationError
 from .interrupts import raise_if_interrupted
 from .io import atomic_path, versions
 from .outputs import Outputs, tip_deformation
 from .references import Reference, trajectory_reference
 
-__all__ = ["simulate", "SimulationResult", "tip_deformation", "DRIVE_TIME_CONSTANT"]
+__all__ = ["simulate", "SimulationResult", "tip_deformation", "DRIVE_TIME_CONSTANT",
+           "DEFAULT_JACOBIAN"]
 
 CHUNK_S = 0.5  # the stroke is checked between chunks of this length
 DRIVE_TIME_CONSTANT = 1e-3  # s: a rate-limited drive's current loop (continuous laws)
 MAX_SAMPLES_BYTES = 2 * 1024**3  # output histories larger than this are refused up front
 MAX_OUTPUT_SAMPLES = 2e6  # each output sample is an integrator output point (1.5e5 per s)
+# The Newton matrix each integrator is fastest with on the paper's PTP (scripts/bench.py):
+# the exact Jacobian costs about as much as differences of the compiled ODE (both near 13
+# evaluations of it), and pays off for IDAS, whose differences also cover the qdd columns.
+DEFAULT_JACOBIAN = {"cvodes": "differences", "idas": "exact"}
 MAX_LAW_CALLS = 1e6  # a sampled law's calls (each a CVODES restart: about 1 ms on this arm)
 
 
@@ -172,11 +178,6 @@ def _plain(value):
     return str(value)
 
 
-def _fast_functions(model, integrator):
-    """The model's compiled ODE (``"cvodes"``) or implicit residual (``"idas"``)."""
-    return model.dynamics.compiled("ode" if integrator == "cvodes" else "implicit")
-
-
 # ---------------------------------------------------------------- argument checks
 def _positive(name, v):
     if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) \
@@ -250,12 +251,13 @@ def _start(model, q0, qd0, reference):
 class _Loop:
     """The closed loop's expressions: state layout, law, drives and plant."""
 
-    def __init__(self, model, controller, feedforward, limits, integrator):
+    def __init__(self, model, controller, feedforward, limits, integrator, jacobian):
         self.model, self.controller, self.ff, self.limits = model, controller, feedforward, limits
         self.n, self.nj = model.nq, model.ntau
         self.nc = controller.n_states if controller is not None else 0
         self.nr = self.nj if limits["rate"] is not None else 0
         self.integrator = integrator
+        self.jacobian = jacobian
         self.p = ca.DM(model.dynamics.parameter_values)
 
     def reference(self, t):
@@ -312,15 +314,14 @@ class _Loop:
         else:
             td_dot, u = ca.MX.zeros(0), u_sat
         xc_dot = state(u)
-        ode_fun, _ = _fast_functions(self.model, "cvodes")
-        xdot = ode_fun(x, u, self.p)
+        xdot = self.model.equations.ode(jacobian=self.jacobian)(x, u, self.p)
         explicit = ca.vertcat(xdot, xc_dot, td_dot)
         post = ca.Function("post", [s, t0, X], [u_cmd, u, explicit])
         if self.integrator == "cvodes":
             return {"x": X, "t": s, "p": t0, "ode": explicit}, post
-        res_fun, _ = _fast_functions(self.model, "idas")
         qdd = ca.MX.sym("qdd", n)
-        alg = res_fun(x[:n], x[n:], qdd, u, self.p)
+        alg = self.model.equations.implicit(jacobian=self.jacobian)(x[:n], x[n:], qdd, u,
+                                                                    self.p)
         dae = {"x": X, "z": qdd, "t": s, "p": t0,
                "ode": ca.vertcat(x[n:], qdd, xc_dot, td_dot), "alg": alg}
         return dae, post
@@ -344,7 +345,7 @@ def _column(expr, n, what, against):
 # ---------------------------------------------------------------- the one entry point
 def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=None,
              limits=None, integrator="cvodes", rtol=1e-6, atol=1e-8, qd0=None,
-             max_steps=200000, noise=None, seed=0, outputs=None):
+             max_steps=200000, noise=None, seed=0, outputs=None, jacobian=None):
     """Simulate the full nonlinear model: open loop, closed loop or tracking.
 
     Parameters
@@ -370,6 +371,11 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         N m/s or N/s); default the controller's own (from its file) or none.
     integrator : {"cvodes", "idas"}
         IDAS needs a continuous law.
+    jacobian : {"differences", "exact"}, optional
+        The Newton matrix of the compiled equations: forward differences of the compiled
+        code, or their exact Jacobian compiled beside them
+        (:meth:`flexarm.equations.Equations.ode`). Default: the faster one measured for the
+        integrator (``DEFAULT_JACOBIAN``: differences for CVODES, exact for IDAS).
     rtol, atol : float
         The integrator's relative and absolute tolerances.
     qd0 : array_like, optional
@@ -447,7 +453,12 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         sensor_fun = Outputs(model)
         for name in outputs:
             sensor_fun.size(name)
-    loop = _Loop(model, controller, ff, lim, integrator)
+    if jacobian is None:
+        jacobian = DEFAULT_JACOBIAN[integrator]
+    if jacobian not in JACOBIANS:
+        raise SimulationError(f"jacobian must be one of {', '.join(JACOBIANS)}, not "
+                              f"{jacobian!r}.")
+    loop = _Loop(model, controller, ff, lim, integrator, jacobian)
     opts = {"abstol": atol, "reltol": rtol, "max_num_steps": int(max_steps)}
     times = np.round(np.arange(0.0, tf + 0.5 * dt, dt) / dt) * dt
     times = times[times <= tf + 1e-12]
@@ -577,7 +588,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
         law = _callable_law(c, n, nj)
     else:
         law = _compiled_law(loop, h, sigma is not None)
-    ode_fun, _ = _fast_functions(model, "cvodes")
+    ode_fun = model.equations.ode(jacobian=loop.jacobian)
     x, u = ca.MX.sym("x", 2 * n), ca.MX.sym("u", nj)
     dae = {"x": x, "p": u, "ode": ode_fun(x, u, loop.p)}
     hybrid = _hybrid_states(loop) if getattr(c, "states_between_samples", False) else None
@@ -676,7 +687,7 @@ def _hybrid_states(loop):
     P = ca.MX.sym("P", nj + ny + 1)
     u, y, t0 = P[:nj], P[nj:nj + ny], P[nj + ny]
     x, xc = X[:2 * n], X[2 * n:]
-    ode_fun, _ = _fast_functions(loop.model, "cvodes")
+    ode_fun = loop.model.equations.ode(jacobian=loop.jacobian)
     t = t0 + s
     ref = dict(loop.reference(t) or {}, u=u)
     xc_dot = _column(c.update(t, y, xc, ref), nc, f"the state derivative of {c.name!r}",
@@ -754,6 +765,7 @@ def _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, messag
     u_app = np.asarray(u_app, dtype=float).reshape(m, nj)
     u_cmd = np.asarray(u_cmd, dtype=float).reshape(m, nj)
     stats["integrator"] = integrator
+    stats["jacobian"] = loop.jacobian
     stats["rtol"], stats["atol"] = rtol, atol
     if "peak_tau_exact" in stats:  # a sampled run: every sample, not only the outputs
         stats["peak_tau"] = stats.pop("peak_tau_exact")

@@ -281,7 +281,7 @@ def _prepare(model_spec, controller_spec, rec):
     if key not in _WORKERS:
         base, spec = load_model(model_spec), load_controller(rec["controller_file"])
         reduced_dynamics(base, spec.get("rigid", False))
-        base.dynamics.compiled("ode")
+        base.equations.ode()
         _WORKERS[key] = (base, spec)
     return _WORKERS[key]
 

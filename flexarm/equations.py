@@ -1,0 +1,361 @@
+"""The equations of motion of one model structure, and everything derived and compiled from
+them (one owner: simulation, linearisation, optimisation and sweeps ask it, never a cache).
+
+Euler-Lagrange equations by CasADi automatic differentiation (no hand-derived dynamics):
+
+    M(q) qdd + h(q, qd) + dV/dq = B tau - D qd_joints - beta K_f(q) qd_f
+
+with M = d2T/dqd2, h = (d/dq dT/dqd) qd - dT/dq, the joint viscous damping D, and the
+stiffness-proportional structural damping of the modal coordinates, K_f = d2(strain)/dq_f2 at
+the current configuration (it depends on the protruding length r). The physical parameters
+p stay symbolic: one :class:`Equations` per model structure serves every parameter value.
+
+The exact Jacobian of the ODE xdot = (qd, M^-1 rhs) is
+
+    d(qdd)/dx = -M^-1 d(M qdd - rhs)/dx  at qdd = M^-1 rhs,    d(qdd)/dtau = M^-1 B,
+
+its upper half [0 I]; it is derived from the residual (one derivative less than
+differentiating through the solve) and compiled beside the ODE. Every M^-1 is a symbolic
+LDL^T solve (M is symmetric positive definite), accurate to about 1e-13 where CasADi's
+expanded solve gave 2e-10 on the paper's arm.
+"""
+
+import casadi as ca
+
+from .codegen import compile_function
+from .energies import build_energies
+
+__all__ = ["Equations", "JACOBIANS"]
+
+JACOBIANS = ("exact", "differences")
+
+
+def _spd_solve(M, B):
+    """M^-1 B for a symmetric positive definite SX matrix M by a symbolic LDL^T
+    factorisation, which needs no pivoting on such a matrix and so keeps the accuracy of a
+    numerical Cholesky solve (CasADi's expanded ``solve`` loses about three more digits on
+    the ill-conditioned mass matrices here, cond(M) ~ 1e7), in a third of its operations."""
+    n = M.shape[0]
+    zero = ca.SX(0)
+    L, d = {}, [None] * n
+    for j in range(n):
+        d[j] = M[j, j] - sum((L[j, k] ** 2 * d[k] for k in range(j)), zero)
+        for i in range(j + 1, n):
+            L[i, j] = (M[i, j] - sum((L[i, k] * L[j, k] * d[k] for k in range(j)), zero)) / d[j]
+    columns = []
+    for c in range(B.shape[1]):
+        y = [None] * n
+        for i in range(n):
+            y[i] = B[i, c] - sum((L[i, k] * y[k] for k in range(i)), zero)
+        x = [None] * n
+        for i in reversed(range(n)):
+            x[i] = y[i] / d[i] - sum((L[k, i] * x[k] for k in range(i + 1, n)), zero)
+        columns.append(ca.vertcat(*x))
+    return ca.horzcat(*columns) if columns else ca.SX(n, 0)
+
+
+def _check_jacobian(jacobian):
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, not {jacobian!r}.")
+
+
+class Equations:
+    """The equations of motion of a chain with its physical parameters p symbolic.
+
+    Parameters
+    ----------
+    chain : flexarm.chain.Chain
+
+    Attributes
+    ----------
+    name : str
+        The chain's name (it names the compiled libraries).
+    nq, ntau : int
+        Numbers of generalised coordinates and of joint inputs.
+    flexible_index : list of int
+        Indices of the modal coordinates in q.
+    parameter_names : list of str
+        Names of the entries of p, in order.
+    parametric : dict of casadi.Function
+        SX Functions with p as the last input: ``mass_matrix`` (q, p), ``bias``
+        (q, qd, tau, p), ``explicit`` (q, qd, tau, p), ``ode`` (x, tau, p), ``implicit``
+        (q, qd, qdd, tau, p), ``energy`` (q, qd, p), ``stiffness`` (q, p),
+        ``potential_gradient`` (q, p).
+    specs : dict
+        For each name of ``parametric``: (inputs, outputs, input names, output names) without p.
+    symbols : dict
+        The SX symbols (q, qd, qdd, tau, p) and expressions (T, V, M, rhs, qdd_expr).
+
+    Notes
+    -----
+    Compiled Functions take p as data: their derivatives with respect to p are declared
+    zero (``is_diff_in``); differentiate the ``compiled=False`` Functions for parameter
+    sensitivities.
+    """
+
+    def __init__(self, chain):
+        nq, nj = chain.nq, chain.njoints
+        q = ca.SX.sym("q", nq)
+        qd = ca.SX.sym("qd", nq)
+        qdd = ca.SX.sym("qdd", nq)
+        tau = ca.SX.sym("tau", nj)
+        p = chain.params.vector
+        en = build_energies(chain, q, qd)
+        T, V = en.kinetic, en.potential
+        dT_dqd = ca.gradient(T, qd)
+        M = ca.jacobian(dT_dqd, qd)
+        M = 0.5 * (M + M.T)
+        h = ca.jtimes(dT_dqd, q, qd) - ca.gradient(T, q)
+        dV = ca.gradient(V, q)
+        Q = ca.SX.zeros(nq)
+        for j, joint in enumerate(chain.joints):
+            Q[j] = tau[j] - joint.damping * qd[j]
+        fi = en.flexible_index
+        if fi:
+            qf = ca.vertcat(*[q[i] for i in fi])
+            Kf = ca.hessian(en.strain, qf)[0]
+            beta = ca.vertcat(*en.damping_ratio)
+            qdf = ca.vertcat(*[qd[i] for i in fi])
+            damp = -(beta * (Kf @ qdf))
+            for k, i in enumerate(fi):
+                Q[i] = Q[i] + damp[k]
+        rhs = Q - h - dV
+        acc = _spd_solve(M, rhs)
+        x = ca.vertcat(q, qd)
+        self.specs = {
+            "mass_matrix": ([q], [M], ["q"], ["M"]),
+            "bias": ([q, qd, tau], [rhs], ["q", "qd", "tau"], ["rhs"]),
+            "explicit": ([q, qd, tau], [acc], ["q", "qd", "tau"], ["qdd"]),
+            "ode": ([x, tau], [ca.vertcat(qd, acc)], ["x", "tau"], ["xdot"]),
+            "implicit": ([q, qd, qdd, tau], [M @ qdd - rhs], ["q", "qd", "qdd", "tau"],
+                         ["residual"]),
+            "energy": ([q, qd], [T, V, en.strain, en.potential - en.strain], ["q", "qd"],
+                       ["T", "V", "strain", "gravity"]),
+            "stiffness": ([q], [ca.hessian(V, q)[0]], ["q"], ["K"]),
+            "potential_gradient": ([q], [dV], ["q"], ["dV"]),
+        }
+        self.parametric = {
+            key: ca.Function(key, ins + [p], outs, names_in + ["p"], names_out)
+            for key, (ins, outs, names_in, names_out) in self.specs.items()}
+        self.symbols = dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, rhs=rhs,
+                            qdd_expr=acc)
+        self.name = chain.name
+        self.nq, self.ntau = nq, nj
+        self.flexible_index = list(fi)
+        self.parameter_names = list(chain.params.names)
+        self._products = {}
+        self._stats = {}
+
+    # ------------------------------------------------------------------ helpers
+    def _memo(self, key, build):
+        if key not in self._products:
+            self._products[key] = build()
+        return self._products[key]
+
+    def _compile(self, kind, fun, companions, diff_in, jacobian):
+        """``fun`` compiled with ``companions`` (or with forward differences), loaded once."""
+        stats = {}
+        options = ({"is_diff_in": diff_in} if jacobian == "exact"
+                   else {"enable_fd": True, "fd_method": "forward"})
+        out = compile_function(fun, companions if jacobian == "exact" else (), options, stats)
+        stats["jacobian"] = jacobian if stats.get("compiled") else "exact"
+        self._stats[(kind, jacobian)] = stats
+        return out
+
+    def _state_jacobian(self):
+        """SX (A, B) = d(xdot)/dx, d(xdot)/dtau of the ODE, from the residual (module notes)."""
+        s = self.symbols
+        q, qd, qdd, tau, M, rhs = s["q"], s["qd"], s["qdd"], s["tau"], s["M"], s["rhs"]
+        n, nj = self.nq, self.ntau
+        acc = s["qdd_expr"]
+        x = ca.vertcat(q, qd)
+        drx = ca.substitute(ca.jacobian(M @ qdd - rhs, x), qdd, acc)
+        A = ca.vertcat(ca.horzcat(ca.SX(n, n), ca.SX.eye(n)), -_spd_solve(M, drx))
+        B = ca.vertcat(ca.SX(n, nj), _spd_solve(M, ca.jacobian(rhs, tau)))
+        return A, B
+
+    # ------------------------------------------------------------------ products
+    def ode(self, compiled=True, jacobian="exact"):
+        """The ODE ``(x, tau, p) -> xdot``, x = [q; qd].
+
+        Parameters
+        ----------
+        compiled : bool
+            Compile to C once per model structure (cached on disk; the VM without a
+            compiler). False: the SX Function (exact AD, no compilation).
+        jacobian : {"exact", "differences"}
+            How the compiled Function's Jacobian (the integrators' Newton matrix) is
+            computed: the exact Jacobian compiled into the same library, or forward
+            differences of the compiled code (the SUNDIALS default).
+
+        Returns
+        -------
+        casadi.Function
+        """
+        _check_jacobian(jacobian)
+        if not compiled:
+            return self.parametric["ode"]
+        return self._memo(("ode", jacobian), lambda: self._compiled_ode(jacobian))
+
+    def _compiled_ode(self, jacobian):
+        s = self.symbols
+        x = ca.vertcat(s["q"], s["qd"])
+        xdot = ca.vertcat(s["qd"], s["qdd_expr"])
+        name = f"{self.name}_ode"
+        fun = ca.Function(name, [x, s["tau"], s["p"]], [xdot], ["x", "tau", "p"], ["xdot"],
+                          {"cse": True})
+        companions = ()
+        if jacobian == "exact":
+            A, B = self._state_jacobian()
+            nominal = ca.SX.sym("out_xdot", xdot.shape[0])
+            jac = ca.Function(f"jac_{name}", [x, s["tau"], s["p"], nominal],
+                              [A, B, ca.SX(xdot.shape[0], s["p"].shape[0])],
+                              ["x", "tau", "p", "out_xdot"],
+                              ["jac_xdot_x", "jac_xdot_tau", "jac_xdot_p"], {"cse": True})
+            companions = (jac,)
+        return self._compile("ode", fun, companions, [True, True, False], jacobian)
+
+    def implicit(self, compiled=True, jacobian="exact"):
+        """The implicit residual ``(q, qd, qdd, tau, p) -> M(q) qdd - rhs(q, qd, tau)``.
+
+        Parameters
+        ----------
+        compiled : bool
+            As for :meth:`ode`.
+        jacobian : {"exact", "differences"}
+            The compiled Function's Jacobian: exact (compiled beside it) or forward
+            differences.
+
+        Returns
+        -------
+        casadi.Function
+        """
+        _check_jacobian(jacobian)
+        if not compiled:
+            return self.parametric["implicit"]
+        return self._memo(("implicit", jacobian), lambda: self._compiled_implicit(jacobian))
+
+    def _compiled_implicit(self, jacobian):
+        s = self.symbols
+        args = [s["q"], s["qd"], s["qdd"], s["tau"], s["p"]]
+        names = ["q", "qd", "qdd", "tau", "p"]
+        r = s["M"] @ s["qdd"] - s["rhs"]
+        name = f"{self.name}_implicit"
+        fun = ca.Function(name, args, [r], names, ["residual"], {"cse": True})
+        companions = ()
+        if jacobian == "exact":
+            nominal = ca.SX.sym("out_residual", self.nq)
+            blocks = [ca.jacobian(r, a) for a in args[:4]] + [ca.SX(self.nq, s["p"].shape[0])]
+            jac = ca.Function(f"jac_{name}", args + [nominal], blocks, names + ["out_residual"],
+                              [f"jac_residual_{k}" for k in names], {"cse": True})
+            companions = (jac,)
+        return self._compile("implicit", fun, companions, [True] * 4 + [False], jacobian)
+
+    def jacobian(self, compiled=True):
+        """The exact Jacobian of the ODE, ``(x, tau, p) -> (A, B)`` with A = d(xdot)/dx
+        (upper half [0 I]) and B = d(xdot)/dtau.
+
+        Parameters
+        ----------
+        compiled : bool
+            The compiled library's Jacobian (the one the integrators use), or an SX Function
+            of the same expressions.
+
+        Returns
+        -------
+        casadi.Function
+        """
+        if not compiled:
+            return self._memo(("jacobian", False), self._symbolic_jacobian)
+        return self._memo(("jacobian", True), self._compiled_jacobian)
+
+    def _symbolic_jacobian(self):
+        s = self.symbols
+        A, B = self._state_jacobian()
+        return ca.Function(f"{self.name}_ode_jacobian", [ca.vertcat(s["q"], s["qd"]),
+                           s["tau"], s["p"]], [A, B], ["x", "tau", "p"], ["A", "B"],
+                           {"cse": True})
+
+    def _compiled_jacobian(self):
+        ode = self.ode(compiled=True, jacobian="exact")
+        n2, nj, n_p = 2 * self.nq, self.ntau, len(self.parameter_names)
+        x, tau, p = ca.MX.sym("x", n2), ca.MX.sym("tau", nj), ca.MX.sym("p", n_p)
+        if not self.compile_stats("ode", "exact").get("compiled"):
+            return self._symbolic_jacobian()
+        blocks = ode.jacobian()(x, tau, p, ca.DM.zeros(n2))
+        return ca.Function(f"{self.name}_ode_jacobian", [x, tau, p], list(blocks[:2]),
+                           ["x", "tau", "p"], ["A", "B"])
+
+    def compile_stats(self, kind="ode", jacobian="exact"):
+        """The compilation of a compiled product (``kind`` "ode" or "implicit"): a dict with
+        ``compile_s``, ``cached``, ``compiled``, ``library`` and ``jacobian`` (empty before
+        it was built)."""
+        return dict(self._stats.get((kind, jacobian), {}))
+
+    def rigid_submodel(self):
+        """The rigid sub-model (modal coordinates, rates and accelerations held at zero):
+        ``(x_j, tau, p) -> (xdot_j, A, B)`` of M_jj(q_j, 0) qdd_j = rhs_j(q_j, 0, 0, tau), the
+        joint rows (the paper's design model).
+
+        Returns
+        -------
+        casadi.Function
+            Outputs ``xdot``, ``A`` = d(xdot)/dx and ``B`` = d(xdot)/dtau.
+        """
+        return self._memo(("reduced", True), lambda: self._reduced(True))
+
+    def flexible_linearization(self):
+        """``(x, tau, p) -> (xdot, A, B)`` of the full model (SX, exact AD).
+
+        Returns
+        -------
+        casadi.Function
+        """
+        return self._memo(("reduced", False), lambda: self._reduced(False))
+
+    def _reduced(self, rigid):
+        s = self.symbols
+        q, qd, tau, p = s["q"], s["qd"], s["tau"], s["p"]
+        M, rhs = s["M"], s["rhs"]
+        if rigid:
+            nj, fi = self.ntau, self.flexible_index
+            zeros = ca.DM.zeros(2 * len(fi))
+            modal = ca.vertcat(*[q[i] for i in fi], *[qd[i] for i in fi])
+            M = ca.substitute(M[:nj, :nj], modal, zeros)
+            rhs = ca.substitute(rhs[:nj], modal, zeros)
+            x = ca.vertcat(q[:nj], qd[:nj])
+            xdot = ca.vertcat(qd[:nj], _spd_solve(M, rhs))
+        else:
+            x = ca.vertcat(q, qd)
+            xdot = ca.vertcat(qd, _spd_solve(M, rhs))
+        return ca.Function("rigid_ode" if rigid else "flexible_ode", [x, tau, p],
+                           [xdot, ca.jacobian(xdot, x), ca.jacobian(xdot, tau)],
+                           ["x", "tau", "p"], ["xdot", "A", "B"])
+
+    def point_derivatives(self, compiled=True):
+        """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit residual r,
+        z = (q, qd, qdd, tau), with common subexpressions eliminated (the optimisation's
+        collocation points). Compiled once per model structure when asked and a compiler
+        exists.
+
+        Returns
+        -------
+        (casadi.Function, casadi.Function)
+            ``jac(z, p) -> J`` and ``hess(z, mu, p) -> H`` (H symmetric).
+        """
+        return self._memo(("point_derivatives", bool(compiled)),
+                          lambda: self._point_derivatives(compiled))
+
+    def _point_derivatives(self, compiled):
+        s = self.symbols
+        z = ca.vertcat(s["q"], s["qd"], s["qdd"], s["tau"])
+        r = self.parametric["implicit"](s["q"], s["qd"], s["qdd"], s["tau"], s["p"])
+        mu = ca.SX.sym("mu", self.nq)
+        H = ca.hessian(ca.dot(mu, r), z)[0]
+        jac = ca.Function(f"{self.name}_point_jac", [z, s["p"]], [ca.jacobian(r, z)],
+                          ["z", "p"], ["J"], {"cse": True})
+        hess = ca.Function(f"{self.name}_point_hess", [z, mu, s["p"]],
+                           [ca.tril2symm(ca.tril(H))], ["z", "mu", "p"], ["H"], {"cse": True})
+        if not compiled:
+            return jac, hess
+        return compile_function(jac), compile_function(hess)

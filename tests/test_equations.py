@@ -1,0 +1,138 @@
+"""The one owner of the derived and compiled equations (flexarm.equations.Equations).
+
+Oracles: central differences of an independent evaluation (numpy's pivoted LU of M and rhs,
+not the symbolic solve the ODE is compiled from), the symbolic (uncompiled) Functions, and
+runs of the same manoeuvre with the two Newton matrices.
+"""
+
+import numpy as np
+import pytest
+
+from flexarm import SimulationError, load_model, simulate
+from flexarm.equations import Equations
+
+OFFSET = {"payload.offset": [-0.07, -0.07, 0.0]}  # torsion and bending coupled
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return load_model("spherical_rrp", OFFSET)
+
+
+def random_state(model, rng):
+    n, nj = model.nq, model.ntau
+    q = rng.uniform(-0.01, 0.01, n)
+    q[:nj] = rng.uniform(-1.0, 1.0, nj)
+    for j, L in model.chain.prismatic:
+        q[j] = rng.uniform(0.2 * L, 0.8 * L)
+    return np.concatenate([q, rng.uniform(-1.0, 1.0, n)]), rng.uniform(-10.0, 10.0, nj)
+
+
+def accurate_ode(model):
+    """xdot from M and rhs solved by numpy's pivoted LU (M is ill-conditioned: joint inertias
+    of kg m^2 beside modal masses of grams, so the symbolic solve's rounding, about 1e-8
+    relative, would swamp differences of step 1e-5)."""
+    eq, p = model.equations, model.dynamics.parameter_values
+    n = model.nq
+
+    def f(x, u):
+        M = np.array(eq.parametric["mass_matrix"](x[:n], p))
+        rhs = np.array(eq.parametric["bias"](x[:n], x[n:], u, p)).ravel()
+        return np.concatenate([x[n:], np.linalg.solve(M, rhs)])
+    return f
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_exact_jacobian_equals_central_differences(arm, compiled, rng):
+    """A = d(xdot)/dx against central differences of step 1e-5 (truncation h^2 |f'''| and
+    rounding eps |f| / h both near 1e-10 of the largest entry, measured 4e-10): agreement to
+    1e-7 of each column's largest entry; a wrong block (e.g. a missing dM/dq qdd term) is
+    off by O(1). B = d(xdot)/dtau is linear in tau, so differences of step 1 are exact up to
+    the rounding of xdot itself (|xdot| reaches 1e7 m/s^2 at these deformations: 1e-9
+    absolute, measured 2e-9): within 1e-9 of B's largest entry plus 1e-15 |xdot|."""
+    f = accurate_ode(arm)
+    x, u = random_state(arm, rng)
+    A, B = (np.array(v) for v in arm.equations.jacobian(compiled)(
+        x, u, arm.dynamics.parameter_values))
+    h = 1e-5
+    A_fd = np.column_stack([(f(x + h * e, u) - f(x - h * e, u)) / (2 * h)
+                            for e in np.eye(x.size)])
+    B_fd = np.column_stack([(f(x, u + e) - f(x, u - e)) / 2 for e in np.eye(u.size)])
+    scale = np.abs(A_fd).max()
+    assert np.abs(A - A_fd).max() < 1e-7 * scale
+    rounding = 1e-15 * np.abs(f(x, u)).max()
+    assert np.abs(B - B_fd).max() < 1e-9 * np.abs(B_fd).max() + rounding
+    n = arm.nq
+    assert np.array_equal(A[:n], np.hstack([np.zeros((n, n)), np.eye(n)]))
+
+
+def test_implicit_jacobian_equals_central_differences(arm, rng):
+    """The compiled residual's exact Jacobian (the one IDAS uses): the residual M qdd - rhs
+    has no solve, so central differences of step 1e-6 agree to 1e-8 of the largest entry
+    (truncation and rounding near 1e-10)."""
+    import casadi as ca
+
+    eq, p = arm.equations, arm.dynamics.parameter_values
+    n, nj = arm.nq, arm.ntau
+    x, u = random_state(arm, rng)
+    qdd = rng.uniform(-5.0, 5.0, n)
+    res = eq.implicit(compiled=True)
+    z = np.concatenate([x, qdd, u])
+    zs = ca.MX.sym("z", z.size)
+    r = res(zs[:n], zs[n:2 * n], zs[2 * n:3 * n], zs[3 * n:], p)
+    J = np.array(ca.Function("J", [zs], [ca.jacobian(r, zs)])(z))
+    plain = eq.implicit(compiled=False)
+
+    def g(zv):
+        return np.array(plain(zv[:n], zv[n:2 * n], zv[2 * n:3 * n], zv[3 * n:], p)).ravel()
+    h = 1e-6
+    J_fd = np.column_stack([(g(z + h * e) - g(z - h * e)) / (2 * h) for e in np.eye(z.size)])
+    assert J.shape == (n, 3 * n + nj)
+    assert np.abs(J - J_fd).max() < 1e-8 * np.abs(J_fd).max()
+
+
+def test_compiled_and_symbolic_ode_agree_and_compilation_is_an_argument(arm, rng):
+    """compiled=False gives the SX Functions themselves (no monkeypatching to switch the
+    compiler off); the compiled ODE equals them to rounding (1e-9 of the largest entry: the
+    same expressions, C instead of the VM, with the ill-conditioned solve's rounding)."""
+    eq, p = arm.equations, arm.dynamics.parameter_values
+    assert eq.ode(compiled=False) is eq.parametric["ode"]
+    assert eq.implicit(compiled=False) is eq.parametric["implicit"]
+    x, u = random_state(arm, rng)
+    plain = np.array(eq.ode(compiled=False)(x, u, p)).ravel()
+    for jacobian in ("exact", "differences"):
+        fast = np.array(eq.ode(compiled=True, jacobian=jacobian)(x, u, p)).ravel()
+        assert np.abs(fast - plain).max() < 1e-9 * np.abs(plain).max()
+    assert eq.ode() is eq.ode()  # built and loaded once
+    with pytest.raises(ValueError, match="jacobian must be one of"):
+        eq.ode(jacobian="broyden")
+
+
+def test_models_of_one_structure_share_their_equations(arm):
+    other = arm.with_overrides({"payload.mass": 0.5})
+    assert other.equations is arm.equations
+    assert isinstance(arm.equations, Equations)
+    assert other.dynamics.parameter_values[arm.equations.parameter_names.index(
+        "payload.mass")] == 0.5
+
+
+@pytest.mark.parametrize("integrator", ["cvodes", "idas"])
+def test_the_exact_newton_matrix_gives_the_same_run(arm, integrator):
+    """The Newton matrix changes how the integrator converges, not what it converges to:
+    0.6 s of the paper's PTP with either Jacobian agrees to 1e-5 of the tip deflection's
+    peak (the runs' own error at rtol 1e-8 is below 1e-7 of it; a wrong Jacobian would
+    fail to converge or drift by far more)."""
+    from flexarm.ptp import build_ptp
+
+    model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", OFFSET)
+    runs = [simulate(model, spec["start"], 0.6, 0.01, controller=ctrl, integrator=integrator,
+                     rtol=1e-8, atol=1e-10, jacobian=j) for j in ("differences", "exact")]
+    assert all(r.status == "ok" for r in runs)
+    for key in ("u", "v", "phi"):
+        a, b = runs[0].tip[key], runs[1].tip[key]
+        assert np.abs(a - b).max() < 1e-5 * np.abs(a).max()
+
+
+def test_an_unknown_jacobian_is_one_sentence(arm):
+    with pytest.raises(SimulationError, match="jacobian must be one of exact, differences"):
+        simulate(arm, [0.0, 0.0, 0.4], 0.1, 0.01, jacobian="broyden")
