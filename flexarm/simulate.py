@@ -807,8 +807,17 @@ def _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, messag
 
 
 # ---------------------------------------------------------------- integrator helpers
+# the integrators' counters kept (CasADi's name -> ours), and their timers (s)
+_COUNTERS = {"nsteps": "nsteps", "nfevals": "nfevals", "nlinsetups": "nlinsetups",
+             "n_call_jacF": "njevals", "nniters": "nniters", "nncfails": "nncfails",
+             "netfails": "netfails"}
+_TIMERS = {"t_wall_jacF": "jacobian_s", "t_wall_daeF": "rhs_s"}
+
+
 def _new_stats():
-    return {"nsteps": 0, "nfevals": 0, "nlinsetups": 0, "njevals": 0, "chunks": 0}
+    out = {key: 0 for key in _COUNTERS.values()}
+    out.update({key: 0.0 for key in _TIMERS.values()}, chunks=0)
+    return out
 
 
 def _solver_message(exc):
@@ -822,9 +831,12 @@ def _solver_message(exc):
 
 def _accumulate(total, st):
     total["chunks"] += 1
-    for key in ("nsteps", "nfevals", "nlinsetups", "njevals"):
+    for key, ours in _COUNTERS.items():
         if key in st:
-            total[key] += int(st[key])
+            total[ours] += int(st[key])
+    for key, ours in _TIMERS.items():
+        if key in st:
+            total[ours] += float(st[key])
 
 
 def _outside(state, stroke):

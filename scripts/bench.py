@@ -1,13 +1,21 @@
 #!/usr/bin/env python3
 """flexarm benchmarks: prints a table (medians of repeated runs, measured in one process).
 
-    python3 scripts/bench.py [--repeat 3] [--only model,ptp,sweep] [--compile-jacobian]
+    python3 scripts/bench.py [--repeat 3] [--only model,modes,ptp,sweep] [--compile-jacobian]
+    python3 scripts/bench.py --json    # one JSON object of all rows, names with units
 
 Rows:
 - model: building the spherical arm (energies, Lagrange, Functions); the one-time C
   compilation of its ODE (cold, in a fresh cache); evaluating M, the explicit right-hand side
-  and its Jacobian, each per evaluation amortised over a mapped Function of 1,000 states.
-- ptp: the paper's 5-s PTP (centred, offset) with CVODES and IDAS at rtol 1e-6, and undamped.
+  and its Jacobians (exact, and forward differences of the compiled code), each per
+  evaluation amortised over a mapped Function of 1,000 states.
+- modes: the same for (bending, torsion) modes (2,2), (4,4), (8,8) of link 3, with the PTP's
+  wall time and the growth exponents in the number of coordinates.
+- ptp: the paper's 5-s PTP (centred, offset) with CVODES and IDAS at rtol 1e-6, each with
+  both Newton matrices (steps, Newton iterations, failures, Jacobian evaluations), and
+  undamped.
+- sweep: 8 cases on 1 and 2 workers, and the machine's own ceiling (a pool of pure-Python
+  work); sweep1000: 1,000 cases (payload offset x mass) on 2 workers (minutes).
 - optimize: the paper's PTP optimised on the full model (N = 100, T = 1.5 s, Radau degree 3):
   IPOPT's solve time and iterations, the time per derivative evaluation (point-by-point vs
   CasADi's own AD of the NLP), and the replay's residual vibration against the LQI step.
@@ -26,9 +34,8 @@ import casadi as ca
 import numpy as np
 
 from flexarm import load_model
-from flexarm.codegen import compile_function
 from flexarm.ptp import build_ptp
-from flexarm.simulate import simulate
+from flexarm.simulate import DEFAULT_JACOBIAN, simulate
 
 ROWS = []
 QUIET = []
@@ -58,52 +65,137 @@ def median_time(fn, repeat):
     return statistics.median(times)
 
 
-def bench_model(repeat, compile_jacobian):
-    say("model (spherical_rrp, 9 coordinates)")
-    row("build model (load + energies + Lagrange + Functions)",
-        median_time(lambda: load_model("spherical_rrp").dynamics, repeat), "s")
-    model = load_model("spherical_rrp")
-    dyn = model.dynamics
-    n, N = model.nq, 1000
-    rng = np.random.default_rng(0)
+def _states(model, N, seed=0):
+    """N random states and inputs of a model (joints in range, small modal coordinates)."""
+    n, nj = model.nq, model.ntau
+    rng = np.random.default_rng(seed)
     X = np.zeros((2 * n, N))
-    X[0], X[1], X[2] = rng.uniform(-2, 2, N), rng.uniform(-1, 1, N), rng.uniform(0.1, 0.7, N)
-    X[3:n] = rng.uniform(-0.01, 0.01, (n - 3, N))
+    X[:nj] = rng.uniform(-1, 1, (nj, N))
+    for j, L in model.chain.prismatic:
+        X[j] = rng.uniform(0.15 * L, 0.9 * L, N)
+    X[nj:n] = rng.uniform(-0.01, 0.01, (n - nj, N))
     X[n:] = rng.uniform(-1, 1, (n, N))
-    U = rng.uniform(-10, 10, (3, N))
-    p = np.tile(dyn.parameter_values[:, None], (1, N))
-    x = ca.SX.sym("x", 2 * n)
-    u, ps = ca.SX.sym("u", 3), ca.SX.sym("p", dyn.parameter_values.size)
-    ode = ca.Function("bench_ode", [x, u, ps], [dyn.parametric["ode"](x, u, ps)], {"cse": True})
-    jac = ca.Function("bench_jac", [x, u, ps], [ca.jacobian(ode(x, u, ps), x)], {"cse": True})
-    mass = ca.Function("bench_M", [x[:n], ps], [dyn.parametric["mass_matrix"](x[:n], ps)], {"cse": True})
-    per = lambda f, *a: median_time(lambda: f.map(N)(*a), repeat) / N * 1e6  # noqa: E731
-    row("M(q), CasADi VM", per(mass, X[:n], p), "us", f"{mass.n_instructions()} instructions")
-    row("explicit RHS, CasADi VM", per(ode, X, U, p), "us", f"{ode.n_instructions()} instructions")
-    row("Jacobian of the RHS (AD), CasADi VM", per(jac, X, U, p), "us",
-        f"{jac.n_instructions()} instructions")
+    U = rng.uniform(-10, 10, (nj, N))
+    return X, U, np.tile(model.dynamics.parameter_values[:, None], (1, N))
+
+
+def _per_evaluation(fun, args, repeat, N):
+    """Median wall time per evaluation (us) of ``fun`` mapped over N points."""
+    mapped = fun.map(N)
+    return median_time(lambda: mapped(*args), repeat) / N * 1e6
+
+
+def _jacobian_of(ode, model):
+    """The Jacobian d(xdot)/dx of an ODE Function as CasADi's integrators form it (MX AD:
+    the compiled exact Jacobian, or forward differences of the compiled code)."""
+    n2, nj, n_p = 2 * model.nq, model.ntau, model.dynamics.parameter_values.size
+    x, u, p = ca.MX.sym("x", n2), ca.MX.sym("u", nj), ca.MX.sym("p", n_p)
+    return ca.Function("bench_jac", [x, u, p], [ca.jacobian(ode(x, u, p), x)])
+
+
+def _cold(fn):
+    """``fn()`` with an empty compiled-code cache (a first run); returns (value, seconds)."""
+    old = os.environ.get("FLEXARM_CACHE")
     with tempfile.TemporaryDirectory() as cache:
         os.environ["FLEXARM_CACHE"] = cache
-        stats = {}
-        t = time.perf_counter()
-        fast = compile_function(ode, stats=stats)
-        row("one-time C compilation of the RHS (cold cache)", time.perf_counter() - t, "s",
-            "paid once, cached on disk")
-        if stats["compiled"]:
-            row("explicit RHS, compiled C", per(fast, X, U, p), "us")
-            fd = ca.external(fast.name(), __import__("flexarm.codegen", fromlist=["x"]).last_library(
-                fast.name()), {"enable_fd": True, "fd_method": "forward"})
-            xs, us_ = ca.MX.sym("x", 2 * n), ca.MX.sym("u", 3)
-            ps_mx = ca.MX.sym("p", dyn.parameter_values.size)
-            jfd = ca.Function("jfd", [xs, us_, ps_mx], [ca.jacobian(fd(xs, us_, ps_mx), xs)])
-            row("Jacobian by forward differences of the compiled RHS", per(jfd, X, U, p), "us",
-                "what the integrators use")
-            if compile_jacobian:
-                t = time.perf_counter()
-                cj = compile_function(jac)
-                row("one-time C compilation of the AD Jacobian", time.perf_counter() - t, "s")
-                row("Jacobian of the RHS (AD), compiled C", per(cj, X, U, p), "us")
-        del os.environ["FLEXARM_CACHE"]
+        try:
+            t = time.perf_counter()
+            out = fn()
+            return out, time.perf_counter() - t
+        finally:
+            if old is None:
+                del os.environ["FLEXARM_CACHE"]
+            else:
+                os.environ["FLEXARM_CACHE"] = old
+
+
+def bench_model(repeat, compile_jacobian):
+    say("model (spherical_rrp, 9 coordinates; per evaluation over a map of 1,000 states)")
+    row("build model (load + energies + Lagrange + Functions)",
+        median_time(lambda: load_model("spherical_rrp").equations, repeat), "s",
+        key="build_model")
+    model = load_model("spherical_rrp")
+    eq, N = model.equations, 1000
+    X, U, P = _states(model, N)
+    plain = eq.ode(compiled=False)
+    mass = eq.parametric["mass_matrix"]
+    row("M(q), CasADi VM", _per_evaluation(mass, (X[:model.nq], P), repeat, N), "us",
+        f"{mass.n_instructions()} instructions", key="mass_matrix_vm")
+    row("explicit RHS, CasADi VM", _per_evaluation(plain, (X, U, P), repeat, N), "us",
+        f"{plain.n_instructions()} instructions", key="rhs_vm")
+    sym_jac = eq.jacobian(compiled=False)
+    row("exact Jacobian of the RHS, CasADi VM", _per_evaluation(sym_jac, (X, U, P), repeat, N),
+        "us", f"{sym_jac.n_instructions()} instructions", key="jacobian_exact_vm")
+    fd, t_fd = _cold(lambda: load_model("spherical_rrp").equations.ode(jacobian="differences"))
+    row("one-time C compilation of the RHS (cold cache)", t_fd, "s",
+        "paid once per model structure, cached on disk", key="compile_ode")
+    if fd.is_a("External"):
+        row("explicit RHS, compiled C", _per_evaluation(fd, (X, U, P), repeat, N), "us",
+            key="rhs_compiled")
+        row("Jacobian by forward differences of the compiled RHS",
+            _per_evaluation(_jacobian_of(fd, model), (X, U, P), repeat, N), "us",
+            "CVODES's Newton matrix (the default)", key="jacobian_fd")
+    if compile_jacobian:
+        exact, t_ex = _cold(lambda: load_model("spherical_rrp").equations.ode(jacobian="exact"))
+        row("one-time C compilation of the RHS with its exact Jacobian", t_ex, "s",
+            key="compile_ode_exact")
+    exact = eq.ode(jacobian="exact")  # from the warm cache
+    if exact.is_a("External"):
+        raw = exact.jacobian()
+        Z = np.zeros((2 * model.nq, N))
+        row("exact Jacobian, compiled C (one call)", _per_evaluation(raw, (X, U, P, Z), repeat, N),
+            "us", key="jacobian_exact")
+        row("exact Jacobian as the integrators call it (MX AD over it)",
+            _per_evaluation(_jacobian_of(exact, model), (X, U, P), repeat, N), "us",
+            key="jacobian_exact_mx")
+
+
+def bench_modes(repeat, compile_jacobian):
+    """Growth with the modes of link 3 (bending per plane, torsion): building, the cold
+    compilation, the RHS and its Jacobians, and the paper's PTP; the growth exponent of the
+    RHS cost in the number of coordinates (least squares in log-log)."""
+    say("growth with modes (spherical_rrp, link 3; per evaluation over 1,000 states)")
+    sizes, rhs_us, ptp_s = [], [], []
+    for b, t in ((2, 2), (4, 4), (8, 8)):
+        tag = f"modes_{b}_{t}"
+        ov = {"link3.modes.bending": b, "link3.modes.torsion": t}
+        t0 = time.perf_counter()
+        model = load_model("spherical_rrp", ov)
+        model.equations
+        row(f"({b},{t}) modes, nq {model.nq}: build", time.perf_counter() - t0, "s",
+            key=f"{tag}_build")
+        fd, t_c = _cold(lambda: load_model("spherical_rrp", ov).equations.ode(
+            jacobian="differences"))
+        row(f"  ({b},{t}): cold compilation of the RHS", t_c, "s",
+            f"{model.equations.ode(compiled=False).n_instructions()} instructions (VM)",
+            key=f"{tag}_compile")
+        X, U, P = _states(model, 1000)
+        fd = model.equations.ode(jacobian="differences")
+        rhs = _per_evaluation(fd, (X, U, P), repeat, 1000)
+        row(f"  ({b},{t}): RHS, compiled", rhs, "us", key=f"{tag}_rhs")
+        row(f"  ({b},{t}): Jacobian by differences", _per_evaluation(
+            _jacobian_of(fd, model), (X, U, P), repeat, 1000), "us", key=f"{tag}_jacobian_fd")
+        if compile_jacobian:
+            exact = model.equations.ode(jacobian="exact")
+            if exact.is_a("External"):
+                row(f"  ({b},{t}): exact Jacobian, compiled", _per_evaluation(
+                    exact.jacobian(), (X, U, P, np.zeros((2 * model.nq, 1000))), repeat, 1000),
+                    "us", key=f"{tag}_jacobian_exact")
+        _, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
+        simulate(model, spec["start"], 0.01, 0.002, controller=ctrl)
+        walls = []
+        for _ in range(repeat):
+            res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
+            walls.append(res.wall_s)
+        row(f"  ({b},{t}): PTP centred, CVODES", statistics.median(walls), "s",
+            f"{res.stats['nsteps']} steps, status {res.status}", key=f"{tag}_ptp")
+        sizes.append(model.nq)
+        rhs_us.append(rhs)
+        ptp_s.append(statistics.median(walls))
+    slope = np.polyfit(np.log(sizes), np.log(rhs_us), 1)[0]
+    row("RHS cost growth exponent in nq (log-log fit)", slope, "", key="modes_rhs_growth_exponent")
+    slope = np.polyfit(np.log(sizes), np.log(ptp_s), 1)[0]
+    row("PTP wall growth exponent in nq (log-log fit)", slope, "", key="modes_ptp_growth_exponent")
 
 
 def bench_ptp(repeat):
@@ -112,19 +204,28 @@ def bench_ptp(repeat):
     for label, ov in cases:
         model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
         for integ in ("cvodes", "idas"):
-            simulate(model, spec["start"], 0.01, 0.002, controller=ctrl, integrator=integ)  # compile/warm
-            walls, steps = [], 0
-            for _ in range(repeat):
-                res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
-                               integrator=integ)
-                walls.append(res.wall_s)
-                steps = res.stats["nsteps"]
-            row(f"PTP {label}, {integ.upper()}", statistics.median(walls), "s",
-                f"{steps} steps, status {res.status}", key=f"ptp_{label}_{integ}")
+            for jac in ("differences", "exact"):
+                default = jac == DEFAULT_JACOBIAN[integ]
+                simulate(model, spec["start"], 0.01, 0.002, controller=ctrl, integrator=integ,
+                         jacobian=jac)  # compile/warm
+                walls = []
+                for _ in range(repeat):
+                    res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
+                                   integrator=integ, jacobian=jac)
+                    walls.append(res.wall_s)
+                st = res.stats
+                row(f"PTP {label}, {integ.upper()}, Jacobian {jac}"
+                    + (" (default)" if default else ""), statistics.median(walls), "s",
+                    f"{st['nsteps']} steps, {st['nniters']} Newton iterations, "
+                    f"{st['nncfails']} convergence / {st['netfails']} error failures, "
+                    f"{st['njevals']} Jacobians ({st['jacobian_s']:.3f} s), status {res.status}",
+                    key=f"ptp_{label}_{integ}" + ("" if default else f"_{jac}"))
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
     res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
+    st = res.stats
     row("PTP centred, CVODES, link3.structural_damping = 0", res.wall_s, "s",
-        f"{res.stats['nsteps']} steps, status {res.status}", key="ptp_centred_undamped_cvodes")
+        f"{st['nsteps']} steps, {st['njevals']} Jacobians ({st['jacobian_s']:.2f} s), status "
+        f"{res.status}", key="ptp_centred_undamped_cvodes")
     bench_controllers(repeat)
 
 
@@ -194,11 +295,14 @@ def bench_optimize(repeat):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--only", default="model,ptp,sweep,optimize")
+    parser.add_argument("--only", default="model,modes,ptp,sweep,optimize",
+                        help="comma-separated sections: model, modes, ptp, sweep, sweep1000, "
+                             "optimize")
     parser.add_argument("--repeat-optimize", type=int, default=1,
                         help="runs of the optimisation row (default 1: it takes about a minute)")
     parser.add_argument("--compile-jacobian", action="store_true",
-                        help="also compile the exact AD Jacobian (several minutes)")
+                        help="also time the cold compilation of the exact Jacobian, and the "
+                             "exact Jacobian of every mode count (minutes)")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object of all rows (names with units) instead")
     args = parser.parse_args(argv)
@@ -209,17 +313,19 @@ def main(argv=None):
         print(f"flexarm benchmarks on {os.cpu_count()} cores; medians of {args.repeat} runs")
     if "model" in only:
         bench_model(args.repeat, args.compile_jacobian)
+    if "modes" in only:
+        bench_modes(args.repeat, args.compile_jacobian)
     if "ptp" in only:
         bench_ptp(args.repeat)
     if "optimize" in only:
         bench_optimize(args.repeat_optimize)
-    if "sweep" in only:
-        try:
-            from bench_sweep import bench_sweep  # noqa: PLC0415
-        except ImportError:
-            bench_sweep = None
-        if bench_sweep is not None:
-            bench_sweep(row, args.repeat)
+    if only & {"sweep", "sweep1000"}:
+        from bench_sweep import bench_sweep, bench_sweep_1000  # noqa: PLC0415
+
+        if "sweep" in only:
+            bench_sweep(row, args.repeat, say)
+        if "sweep1000" in only:
+            bench_sweep_1000(row, say)
     if args.json:
         import json
 

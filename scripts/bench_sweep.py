@@ -1,15 +1,40 @@
-"""Sweep rows of scripts/bench.py: 8 paper PTP cases on 1 and on 2 local workers."""
+"""Sweep rows of scripts/bench.py: 8 paper PTP cases on 1 and on 2 local workers, the
+machine's own ceiling for the speed-up, and (``--only sweep1000``) 1,000 cases."""
 
+import multiprocessing
 import statistics
 import tempfile
 import time
 
 from flexarm.ptp import run_ptp
-from flexarm.sweep import sweep
+from flexarm.sweep import grid_cases, sweep
 
 
-def bench_sweep(row, repeat=3):
-    print("sweep (8 cases of the paper's 5-s PTP, payload offsets along a line)")
+def _spin(_):
+    """Pure-Python work of about 0.3 s (no flexarm, no files, no memory traffic)."""
+    total = 0
+    for i in range(3_000_000):
+        total += i * i % 7
+    return total
+
+
+def pool_ceiling(repeat=3):
+    """The speed-up of 2 processes over 1 on pure-Python work: what the machine gives any
+    two workers at this moment (below 2 when other processes share its cores)."""
+    ratios = []
+    for _ in range(repeat):
+        walls = {}
+        for workers in (1, 2):
+            t = time.perf_counter()
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                pool.map(_spin, range(8))
+            walls[workers] = time.perf_counter() - t
+        ratios.append(walls[1] / walls[2])
+    return statistics.median(ratios)
+
+
+def bench_sweep(row, repeat=3, say=print):
+    say("sweep (8 cases of the paper's 5-s PTP, payload offsets along a line)")
     cases = [{"payload.offset": [-0.0707 * k / 7, -0.0707 * k / 7, 0.0]} for k in range(8)]
     run_ptp("spherical_rrp", "lqi_paper")  # warm the compiled-code cache
     single_wall = statistics.median(run_ptp("spherical_rrp", "lqi_paper")[2].wall_s
@@ -26,14 +51,19 @@ def bench_sweep(row, repeat=3):
     for workers in (1, 2):
         rows = runs[workers]
         row(f"sweep of 8 cases, {workers} worker{'s' if workers > 1 else ''} (cases and summary)",
-            totals[workers], "s", f"{sum(r['status'] == 'ok' for r in rows)}/8 ok")
+            totals[workers], "s", f"{sum(r['status'] == 'ok' for r in rows)}/8 ok",
+            key=f"sweep_8_{workers}_workers")
         if workers == 1:
             per_case = statistics.median(r["wall_s"] for r in rows)
-            row("  per case: total / 8 (1 worker; design, simulation, files)", totals[1] / 8, "s")
+            row("  per case: total / 8 (1 worker; design, simulation, files)", totals[1] / 8, "s",
+                key="sweep_8_per_case")
             row("  per case: median simulation wall time in the sweep", per_case, "s",
                 f"single flexarm ptp run (median): {single_wall:.3f} s "
-                f"({100 * (per_case / single_wall - 1):+.0f} %)")
-    row("speed-up, 2 workers over 1", totals[1] / totals[2], "x", "target >= 1.7")
+                f"({100 * (per_case / single_wall - 1):+.0f} %)", key="sweep_8_simulation")
+    row("speed-up, 2 workers over 1", totals[1] / totals[2], "x", "target >= 1.8",
+        key="sweep_speedup_2_workers")
+    row("  the machine's ceiling now: 2 processes of pure-Python work over 1", pool_ceiling(),
+        "x", "no flexarm: other processes sharing the cores", key="sweep_ceiling_2_workers")
     from flexarm.plots import plot_sweep
 
     with tempfile.TemporaryDirectory() as out:
@@ -41,4 +71,23 @@ def bench_sweep(row, repeat=3):
                      plots=False)
         t = time.perf_counter()
         plot_sweep(rows, cases, out, f"{out}/cases")
-        row("  the comparison plots at the end (serial)", time.perf_counter() - t, "s")
+        row("  the comparison plots at the end (serial)", time.perf_counter() - t, "s",
+            key="sweep_plots")
+
+
+def bench_sweep_1000(row, say=print):
+    """1,000 cases of the paper's 5-s PTP: payload offset (40 values along x) x mass (25)."""
+    say("sweep of 1,000 cases (payload offset x mass), 2 workers")
+    offsets = [[-0.0707 * k / 39, 0.0, 0.0] for k in range(40)]
+    masses = [0.1 + 0.4 * k / 24 for k in range(25)]
+    cases = grid_cases({"payload.offset": offsets, "payload.mass": masses})
+    run_ptp("spherical_rrp", "lqi_paper")  # warm the compiled-code cache
+    with tempfile.TemporaryDirectory() as out:
+        t = time.perf_counter()
+        rows = sweep("spherical_rrp", "lqi_paper", cases, out, workers=2, progress=False,
+                     plots=False)
+        wall = time.perf_counter() - t
+    ok = sum(r["status"] == "ok" for r in rows)
+    row("sweep of 1,000 cases, 2 workers", wall, "s", f"{ok}/{len(rows)} ok; target 60 s",
+        key="sweep_1000")
+    row("  per case", wall / len(rows), "s", key="sweep_1000_per_case")
