@@ -18,6 +18,11 @@ its upper half [0 I]; it is derived from the residual (one derivative less than
 differentiating through the solve) and compiled beside the ODE. Every M^-1 is a symbolic
 LDL^T solve (M is symmetric positive definite), accurate to about 1e-13 where CasADi's
 expanded solve gave 2e-10 on the paper's arm.
+
+The integrators' Newton matrix need not be that derivative: its stiff part, with the
+mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural
+damping, inputs) exact and the velocity terms left out, costs 20 us instead of 300 us, and
+the modes that make the problem stiff are in it.
 """
 
 import casadi as ca
@@ -27,7 +32,7 @@ from .energies import build_energies
 
 __all__ = ["Equations", "JACOBIANS"]
 
-JACOBIANS = ("exact", "differences")
+JACOBIANS = ("exact", "differences", "stiff")
 
 
 def _spd_solve(M, B):
@@ -143,6 +148,7 @@ class Equations:
         self.nq, self.ntau = nq, nj
         self.flexible_index = list(fi)
         self.parameter_names = list(chain.params.names)
+        self._forces = (Q, dV)  # the applied forces and the potential's gradient
         self._products = {}
         self._stats = {}
 
@@ -155,9 +161,9 @@ class Equations:
     def _compile(self, kind, fun, companions, diff_in, jacobian):
         """``fun`` compiled with ``companions`` (or with forward differences), loaded once."""
         stats = {}
-        options = ({"is_diff_in": diff_in} if jacobian == "exact"
-                   else {"enable_fd": True, "fd_method": "forward"})
-        out = compile_function(fun, companions if jacobian == "exact" else (), options, stats)
+        options = ({"enable_fd": True, "fd_method": "forward"} if jacobian == "differences"
+                   else {"is_diff_in": diff_in})
+        out = compile_function(fun, companions, options, stats)
         stats["jacobian"] = jacobian if stats.get("compiled") else "exact"
         self._stats[(kind, jacobian)] = stats
         return out
@@ -174,8 +180,21 @@ class Equations:
         B = ca.vertcat(ca.SX(n, nj), _spd_solve(M, ca.jacobian(rhs, tau)))
         return A, B
 
+    def _stiff_jacobian(self):
+        """SX (A, B) of the stiff part of the ODE: the mass matrix, the stiffness dV/dq and
+        the applied forces' rates (damping, inputs) exact, the velocity terms h(q, qd) and
+        dM/dq left out. A Newton matrix for the integrators, not a derivative."""
+        s = self.symbols
+        q, qd, tau, M = s["q"], s["qd"], s["tau"], s["M"]
+        Q, dV = self._forces
+        n, nj = self.nq, self.ntau
+        drx = ca.horzcat(ca.jacobian(dV - Q, q), -ca.jacobian(Q, qd))
+        A = ca.vertcat(ca.horzcat(ca.SX(n, n), ca.SX.eye(n)), -_spd_solve(M, drx))
+        B = ca.vertcat(ca.SX(n, nj), _spd_solve(M, ca.jacobian(Q, tau)))
+        return A, B
+
     # ------------------------------------------------------------------ products
-    def ode(self, compiled=True, jacobian="exact"):
+    def ode(self, compiled=True, jacobian="differences"):
         """The ODE ``(x, tau, p) -> xdot``, x = [q; qd].
 
         Parameters
@@ -183,10 +202,13 @@ class Equations:
         compiled : bool
             Compile to C once per model structure (cached on disk; the VM without a
             compiler). False: the SX Function (exact AD, no compilation).
-        jacobian : {"exact", "differences"}
+        jacobian : {"exact", "differences", "stiff"}
             How the compiled Function's Jacobian (the integrators' Newton matrix) is
-            computed: the exact Jacobian compiled into the same library, or forward
-            differences of the compiled code (the SUNDIALS default).
+            computed: the exact Jacobian compiled into the same library, forward
+            differences of the compiled code (the SUNDIALS default), or the stiff part of
+            the Jacobian (M, dV/dq and the forces' rates exact, the velocity terms h and
+            dM/dq qdd left out: a Newton matrix, not a derivative; do not differentiate a
+            ``"stiff"`` Function for anything else).
 
         Returns
         -------
@@ -205,8 +227,8 @@ class Equations:
         fun = ca.Function(name, [x, s["tau"], s["p"]], [xdot], ["x", "tau", "p"], ["xdot"],
                           {"cse": True})
         companions = ()
-        if jacobian == "exact":
-            A, B = self._state_jacobian()
+        if jacobian in ("exact", "stiff"):
+            A, B = self._state_jacobian() if jacobian == "exact" else self._stiff_jacobian()
             nominal = ca.SX.sym("out_xdot", xdot.shape[0])
             jac = ca.Function(f"jac_{name}", [x, s["tau"], s["p"], nominal],
                               [A, B, ca.SX(xdot.shape[0], s["p"].shape[0])],
@@ -215,16 +237,16 @@ class Equations:
             companions = (jac,)
         return self._compile("ode", fun, companions, [True, True, False], jacobian)
 
-    def implicit(self, compiled=True, jacobian="exact"):
+    def implicit(self, compiled=True, jacobian="differences"):
         """The implicit residual ``(q, qd, qdd, tau, p) -> M(q) qdd - rhs(q, qd, tau)``.
 
         Parameters
         ----------
         compiled : bool
             As for :meth:`ode`.
-        jacobian : {"exact", "differences"}
-            The compiled Function's Jacobian: exact (compiled beside it) or forward
-            differences.
+        jacobian : {"exact", "differences", "stiff"}
+            The compiled Function's Jacobian: exact (compiled beside it), forward
+            differences, or the stiff part (a Newton matrix only), as for :meth:`ode`.
 
         Returns
         -------
@@ -243,9 +265,15 @@ class Equations:
         name = f"{self.name}_implicit"
         fun = ca.Function(name, args, [r], names, ["residual"], {"cse": True})
         companions = ()
-        if jacobian == "exact":
+        if jacobian in ("exact", "stiff"):
             nominal = ca.SX.sym("out_residual", self.nq)
-            blocks = [ca.jacobian(r, a) for a in args[:4]] + [ca.SX(self.nq, s["p"].shape[0])]
+            if jacobian == "exact":
+                blocks = [ca.jacobian(r, a) for a in args[:4]]
+            else:  # the stiff part (see _stiff_jacobian): M, dV/dq and the forces' rates
+                Q, dV = self._forces
+                blocks = [ca.jacobian(dV - Q, s["q"]), -ca.jacobian(Q, s["qd"]), s["M"],
+                          -ca.jacobian(Q, s["tau"])]
+            blocks.append(ca.SX(self.nq, s["p"].shape[0]))
             jac = ca.Function(f"jac_{name}", args + [nominal], blocks, names + ["out_residual"],
                               [f"jac_residual_{k}" for k in names], {"cse": True})
             companions = (jac,)
@@ -286,7 +314,7 @@ class Equations:
         return ca.Function(f"{self.name}_ode_jacobian", [x, tau, p], list(blocks[:2]),
                            ["x", "tau", "p"], ["A", "B"])
 
-    def compile_stats(self, kind="ode", jacobian="exact"):
+    def compile_stats(self, kind="ode", jacobian="differences"):
         """The compilation of a compiled product (``kind`` "ode" or "implicit"): a dict with
         ``compile_s``, ``cached``, ``compiled``, ``library`` and ``jacobian`` (empty before
         it was built)."""

@@ -47,9 +47,10 @@ class Dynamics:
         raise AttributeError(name)
 
     def compiled(self, kind="ode"):
-        """The compiled parametric ODE (``kind="ode"``) or implicit residual (``"implicit"``)
-        with its exact Jacobian, and the stats of its compilation: ``(Function, dict)``
-        (:meth:`flexarm.equations.Equations.ode` and ``implicit``)."""
+        """The compiled parametric ODE (``kind="ode"``) or implicit residual (``"implicit"``),
+        its derivatives by forward differences of the compiled code, and the stats of its
+        compilation: ``(Function, dict)`` (:meth:`flexarm.equations.Equations.ode` and
+        ``implicit``)."""
         if kind not in ("ode", "implicit"):
             raise ValueError(f"kind must be 'ode' or 'implicit', not {kind!r}.")
         fun = getattr(self.equations, kind)(compiled=True)

@@ -45,10 +45,10 @@ CHUNK_S = 0.5  # the stroke is checked between chunks of this length
 DRIVE_TIME_CONSTANT = 1e-3  # s: a rate-limited drive's current loop (continuous laws)
 MAX_SAMPLES_BYTES = 2 * 1024**3  # output histories larger than this are refused up front
 MAX_OUTPUT_SAMPLES = 2e6  # each output sample is an integrator output point (1.5e5 per s)
-# The Newton matrix each integrator is fastest with on the paper's PTP (scripts/bench.py):
-# the exact Jacobian costs about as much as differences of the compiled ODE (both near 13
-# evaluations of it), and pays off for IDAS, whose differences also cover the qdd columns.
-DEFAULT_JACOBIAN = {"cvodes": "differences", "idas": "exact"}
+# The Newton matrix of the integrators (scripts/bench.py, the paper's PTP): the stiff part of
+# the Jacobian (M, stiffness, damping; 20 us) converges as well as the exact one (300 us, as
+# costly as differences of the compiled ODE) and halves the run.
+DEFAULT_JACOBIAN = {"cvodes": "stiff", "idas": "stiff"}
 MAX_LAW_CALLS = 1e6  # a sampled law's calls (each a CVODES restart: about 1 ms on this arm)
 
 
@@ -371,11 +371,12 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         N m/s or N/s); default the controller's own (from its file) or none.
     integrator : {"cvodes", "idas"}
         IDAS needs a continuous law.
-    jacobian : {"differences", "exact"}, optional
-        The Newton matrix of the compiled equations: forward differences of the compiled
-        code, or their exact Jacobian compiled beside them
-        (:meth:`flexarm.equations.Equations.ode`). Default: the faster one measured for the
-        integrator (``DEFAULT_JACOBIAN``: differences for CVODES, exact for IDAS).
+    jacobian : {"stiff", "exact", "differences"}, optional
+        The integrator's Newton matrix (:meth:`flexarm.equations.Equations.ode`): the stiff
+        part of the Jacobian (mass, stiffness and damping exact, velocity terms left out),
+        the exact Jacobian, or forward differences of the compiled code. It changes how
+        the Newton iterations converge, not the answer (the error test is the same).
+        Default ``DEFAULT_JACOBIAN[integrator]`` ("stiff", the fastest measured).
     rtol, atol : float
         The integrator's relative and absolute tolerances.
     qd0 : array_like, optional

@@ -76,7 +76,7 @@ def test_implicit_jacobian_equals_central_differences(arm, rng):
     n, nj = arm.nq, arm.ntau
     x, u = random_state(arm, rng)
     qdd = rng.uniform(-5.0, 5.0, n)
-    res = eq.implicit(compiled=True)
+    res = eq.implicit(compiled=True, jacobian="exact")
     z = np.concatenate([x, qdd, u])
     zs = ca.MX.sym("z", z.size)
     r = res(zs[:n], zs[n:2 * n], zs[2 * n:3 * n], zs[3 * n:], p)
@@ -100,7 +100,7 @@ def test_compiled_and_symbolic_ode_agree_and_compilation_is_an_argument(arm, rng
     assert eq.implicit(compiled=False) is eq.parametric["implicit"]
     x, u = random_state(arm, rng)
     plain = np.array(eq.ode(compiled=False)(x, u, p)).ravel()
-    for jacobian in ("exact", "differences"):
+    for jacobian in ("exact", "differences", "stiff"):
         fast = np.array(eq.ode(compiled=True, jacobian=jacobian)(x, u, p)).ravel()
         assert np.abs(fast - plain).max() < 1e-9 * np.abs(plain).max()
     assert eq.ode() is eq.ode()  # built and loaded once
@@ -116,23 +116,53 @@ def test_models_of_one_structure_share_their_equations(arm):
         "payload.mass")] == 0.5
 
 
+def stiff_and_exact(model, x, u):
+    eq, p = model.equations, model.dynamics.parameter_values
+    z = np.zeros(x.size)
+    stiff = [np.array(v) for v in eq.ode(jacobian="stiff").jacobian()(x, u, p, z)[:2]]
+    exact = [np.array(v) for v in eq.jacobian(compiled=False)(x, u, p)]
+    return stiff, exact
+
+
+def test_the_stiff_newton_matrix_is_the_jacobian_at_rest_in_equilibrium(arm, rng):
+    """The stiff part leaves out only terms that vanish at rest in static equilibrium
+    (h and its derivatives are quadratic and linear in qd, dM/dq qdd needs qdd != 0): there
+    it equals the exact Jacobian to rounding (1e-9 of the largest entry; the rounding of the
+    two solves). Away from rest it differs (by about 1e-3 of the largest entry on the
+    paper's arm), so the test can fail."""
+    from flexarm.linearize import static_input
+
+    q = arm.static_equilibrium(np.r_[0.3, 0.5, 0.45, np.zeros(arm.nq - 3)])
+    x, u = np.r_[q, np.zeros(arm.nq)], static_input(arm, q)
+    (As, Bs), (A, B) = stiff_and_exact(arm, x, u)
+    assert np.abs(As - A).max() < 1e-9 * np.abs(A).max()
+    assert np.abs(Bs - B).max() < 1e-9 * np.abs(B).max()
+    moving, tau = random_state(arm, rng)
+    (As, _), (A, _) = stiff_and_exact(arm, moving, tau)
+    assert np.abs(As - A).max() > 1e-6 * np.abs(A).max()
+
+
 @pytest.mark.parametrize("integrator", ["cvodes", "idas"])
-def test_the_exact_newton_matrix_gives_the_same_run(arm, integrator):
-    """The Newton matrix changes how the integrator converges, not what it converges to:
-    0.6 s of the paper's PTP with either Jacobian agrees to 1e-5 of the tip deflection's
-    peak (the runs' own error at rtol 1e-8 is below 1e-7 of it; a wrong Jacobian would
-    fail to converge or drift by far more)."""
+def test_every_newton_matrix_gives_the_same_run(arm, integrator):
+    """The Newton matrix changes how the integrator converges, not what it converges to
+    (the error test is the same): 0.6 s of the paper's PTP with each agrees to 1e-5 of the
+    tip deflection's peak (the runs' own error at rtol 1e-8 is below 1e-7 of it; a wrong
+    matrix fails to converge or drifts by far more)."""
     from flexarm.ptp import build_ptp
 
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", OFFSET)
     runs = [simulate(model, spec["start"], 0.6, 0.01, controller=ctrl, integrator=integrator,
-                     rtol=1e-8, atol=1e-10, jacobian=j) for j in ("differences", "exact")]
+                     rtol=1e-8, atol=1e-10, jacobian=j)
+            for j in ("differences", "exact", "stiff")]
     assert all(r.status == "ok" for r in runs)
+    assert [r.stats["jacobian"] for r in runs] == ["differences", "exact", "stiff"]
     for key in ("u", "v", "phi"):
-        a, b = runs[0].tip[key], runs[1].tip[key]
-        assert np.abs(a - b).max() < 1e-5 * np.abs(a).max()
+        a = runs[0].tip[key]
+        for other in runs[1:]:
+            assert np.abs(a - other.tip[key]).max() < 1e-5 * np.abs(a).max()
 
 
 def test_an_unknown_jacobian_is_one_sentence(arm):
-    with pytest.raises(SimulationError, match="jacobian must be one of exact, differences"):
+    with pytest.raises(SimulationError, match="jacobian must be one of exact, differences, "
+                                              "stiff"):
         simulate(arm, [0.0, 0.0, 0.4], 0.1, 0.01, jacobian="broyden")
