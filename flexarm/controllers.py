@@ -227,6 +227,20 @@ def riccati(fun, what, *args, **kw):
                               "check that the weights are of sensible size.") from None
 
 
+def _detectable(A, C):
+    """The PBH test: every eigenvalue of A on or right of the imaginary axis is seen by C
+    (rank [A - lambda I; C] = n, judged to 1e-10 of the matrices' largest entry)."""
+    n = A.shape[0]
+    scale = max(np.abs(A).max(), np.abs(C).max(), 1.0)
+    for lam in np.linalg.eigvals(A):
+        if lam.real < -1e-9 * max(1.0, abs(lam)):
+            continue
+        s = np.linalg.svd(np.vstack([A - lam * np.eye(n), C]), compute_uv=False)
+        if s[-1] <= 1e-10 * scale:
+            return False
+    return True
+
+
 def check_design(Q, poles, name):
     """Refuse a design that would not move the arm to its target: Q weighting nothing (the
     gain is zero) or a closed-loop pole left on or right of the imaginary axis."""
@@ -717,14 +731,20 @@ def lqg(model, target, Q, R, sensors, noise=None, sample_time=None):
     QN, RN = np.diag(sigma_w**2), np.diag(sigma_y**2)
     import warnings
 
+    undetectable = ControllerError(
+        f"the sensors {sensors} do not make the state detectable (the Kalman filter has no "
+        "stable gain); measure positions, e.g. the joint values and a root strain.")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # an undetectable pair is judged below, in one sentence
-        L, _, E = riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
+        try:
+            L, _, E = riccati(control.lqe, "Kalman filter", sys.A, sys.B, C, QN, RN)
+        except ControllerError:  # the solver's failure on an undetectable pair is that
+            if not _detectable(np.asarray(sys.A), C):
+                raise undetectable from None
+            raise
     L = np.asarray(L)
     if not np.all(np.isfinite(L)) or np.max(np.real(E)) >= 0 or np.abs(L).max() > 1e12:
-        raise ControllerError(f"the sensors {sensors} do not make the state detectable (the "
-                              "Kalman filter has no stable gain); measure positions, e.g. the "
-                              "joint values and a root strain.")
+        raise undetectable
     return LQGController(model, lqr_part, np.asarray(L), sensors, C, QN, RN,
                          sample_time=sample_time)
 

@@ -148,6 +148,11 @@ def bench_model(repeat, compile_jacobian):
         row("exact Jacobian as the integrators call it (MX AD over it)",
             _per_evaluation(_jacobian_of(exact, model), (X, U, P), repeat, N), "us",
             key="jacobian_exact_mx")
+    stiff = eq.ode(jacobian="stiff")
+    if stiff.is_a("External"):
+        row("stiff part of the Jacobian (the default Newton matrix), compiled, as called",
+            _per_evaluation(_jacobian_of(stiff, model), (X, U, P), repeat, N), "us",
+            "M, stiffness, damping exact; velocity terms left out", key="jacobian_stiff")
 
 
 def bench_modes(repeat, compile_jacobian):
@@ -169,12 +174,15 @@ def bench_modes(repeat, compile_jacobian):
         row(f"  ({b},{t}): cold compilation of the RHS", t_c, "s",
             f"{model.equations.ode(compiled=False).n_instructions()} instructions (VM)",
             key=f"{tag}_compile")
-        X, U, P = _states(model, 1000)
-        fd = model.equations.ode(jacobian="differences")
+        X, U, P = _states(model, 1000)  # fd: loaded from the cold cache (still mapped)
         rhs = _per_evaluation(fd, (X, U, P), repeat, 1000)
         row(f"  ({b},{t}): RHS, compiled", rhs, "us", key=f"{tag}_rhs")
         row(f"  ({b},{t}): Jacobian by differences", _per_evaluation(
             _jacobian_of(fd, model), (X, U, P), repeat, 1000), "us", key=f"{tag}_jacobian_fd")
+        stiff = model.equations.ode(jacobian="stiff")
+        row(f"  ({b},{t}): stiff Newton matrix (the default), as called", _per_evaluation(
+            _jacobian_of(stiff, model), (X, U, P), repeat, 1000), "us",
+            key=f"{tag}_jacobian_stiff")
         if compile_jacobian:
             exact = model.equations.ode(jacobian="exact")
             if exact.is_a("External"):
@@ -204,7 +212,7 @@ def bench_ptp(repeat):
     for label, ov in cases:
         model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
         for integ in ("cvodes", "idas"):
-            for jac in ("differences", "exact"):
+            for jac in ("stiff", "exact", "differences"):
                 default = jac == DEFAULT_JACOBIAN[integ]
                 simulate(model, spec["start"], 0.01, 0.002, controller=ctrl, integrator=integ,
                          jacobian=jac)  # compile/warm
