@@ -275,13 +275,16 @@ def _prepare(model_spec, controller_spec, rec):
     files' digests are part of the key: a file edited between two sweeps is read again."""
     from .linearize import reduced_dynamics
     from .controller_files import load_controller
+    from .simulate import DEFAULT_JACOBIAN
     from .model import load_model
 
     key = (str(model_spec), rec["controller_file"], rec["model_sha256"], rec["controller_sha256"])
     if key not in _WORKERS:
         base, spec = load_model(model_spec), load_controller(rec["controller_file"])
         reduced_dynamics(base, spec.get("rigid", False))
-        base.equations.ode()
+        integrator = rec["integrator"]
+        compiled = base.equations.ode if integrator == "cvodes" else base.equations.implicit
+        compiled(jacobian=DEFAULT_JACOBIAN[integrator])  # what simulate will integrate
         _WORKERS[key] = (base, spec)
     return _WORKERS[key]
 
