@@ -166,3 +166,24 @@ def test_an_unknown_jacobian_is_one_sentence(arm):
     with pytest.raises(SimulationError, match="jacobian must be one of exact, differences, "
                                               "stiff"):
         simulate(arm, [0.0, 0.0, 0.4], 0.1, 0.01, jacobian="broyden")
+
+
+@pytest.mark.parametrize("name", sorted(__import__("flexarm.resources", fromlist=["x"])
+                                        .bundled_files("models")))
+def test_accelerations_equal_a_pivoted_lu_solve_on_every_bundled_model(name, rng):
+    """qdd = M^-1 rhs (the symbolic LDL^T solve, SX and compiled) against numpy's pivoted LU
+    of the same M and rhs at random states. Both are backward stable; the measured gap is
+    1e-13 of the largest acceleration on the paper's arm (cond(M) ~ 1e7), so 1e-11 holds
+    with margin (the expanded solve used before gave 2e-10 at a state of the offset arm)."""
+    model = load_model(name)
+    eq, p = model.equations, model.dynamics.parameter_values
+    n = model.nq
+    fast = eq.ode(jacobian="stiff")
+    for _ in range(3):
+        x, u = random_state(model, rng)
+        M = np.array(eq.parametric["mass_matrix"](x[:n], p))
+        rhs = np.array(eq.parametric["bias"](x[:n], x[n:], u, p)).ravel()
+        ref = np.linalg.solve(M, rhs)
+        for f in (eq.ode(compiled=False), fast):
+            qdd = np.array(f(x, u, p)).ravel()[n:]
+            assert np.abs(qdd - ref).max() < 1e-11 * np.abs(ref).max()
