@@ -156,14 +156,16 @@ def bench_model(repeat, compile_jacobian):
 
 
 def bench_modes(repeat, compile_jacobian):
-    """Growth with the modes of link 3 (bending per plane, torsion): building, the cold
-    compilation, the RHS and its Jacobians, and the paper's PTP; the growth exponent of the
-    RHS cost in the number of coordinates (least squares in log-log)."""
+    """Growth with the modes of link 3 (bending per plane, torsion; Gauss-Legendre nodes
+    2 n + 4, the least the model file accepts, 8 for (2,2)): building, the cold compilation,
+    the RHS and its Jacobians, and the paper's PTP; the growth exponents in the number of
+    coordinates (least squares in log-log)."""
     say("growth with modes (spherical_rrp, link 3; per evaluation over 1,000 states)")
     sizes, rhs_us, ptp_s = [], [], []
     for b, t in ((2, 2), (4, 4), (8, 8)):
         tag = f"modes_{b}_{t}"
-        ov = {"link3.modes.bending": b, "link3.modes.torsion": t}
+        ov = {"link3.modes.bending": b, "link3.modes.torsion": t,
+              "link3.quadrature": max(8, 2 * max(b, t) + 4)}  # the least the file allows
         t0 = time.perf_counter()
         model = load_model("spherical_rrp", ov)
         model.equations
