@@ -48,9 +48,10 @@ def say(text):
 
 
 def row(name, value, unit, note="", key=None):
-    """One benchmark row; ``key`` names it (with its unit) in the --json object."""
+    """One benchmark row; ``key`` names it (with its unit, ratios without) in the --json
+    object."""
     key = key or "_".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
-    key = key if key.endswith(f"_{unit}") or not unit else f"{key}_{unit}"
+    key = key if key.endswith(f"_{unit}") or unit in ("", "x") else f"{key}_{unit}"
     ROWS.append((key, name, value, unit, note))
     if not QUIET:
         print(f"  {name:<58} {value:>12.4g} {unit:<6} {note}", flush=True)
