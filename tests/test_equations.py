@@ -42,7 +42,7 @@ def accurate_ode(model):
     return f
 
 
-@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("compiled", [pytest.param(True, marks=pytest.mark.slow), False])
 def test_exact_jacobian_equals_central_differences(arm, compiled, rng):
     """A = d(xdot)/dx against central differences of step 1e-5 (truncation h^2 |f'''| and
     rounding eps |f| / h both near 1e-10 of the largest entry, measured 4e-10): agreement to
@@ -66,6 +66,7 @@ def test_exact_jacobian_equals_central_differences(arm, compiled, rng):
     assert np.array_equal(A[:n], np.hstack([np.zeros((n, n)), np.eye(n)]))
 
 
+@pytest.mark.slow  # compiles the residual's exact Jacobian once (about a minute, then cached)
 def test_implicit_jacobian_equals_central_differences(arm, rng):
     """The compiled residual's exact Jacobian (the one IDAS uses): the residual M qdd - rhs
     has no solve, so central differences of step 1e-6 agree to 1e-8 of the largest entry
@@ -100,7 +101,7 @@ def test_compiled_and_symbolic_ode_agree_and_compilation_is_an_argument(arm, rng
     assert eq.implicit(compiled=False) is eq.parametric["implicit"]
     x, u = random_state(arm, rng)
     plain = np.array(eq.ode(compiled=False)(x, u, p)).ravel()
-    for jacobian in ("exact", "differences", "stiff"):
+    for jacobian in ("differences", "stiff"):  # "exact": the slow tests above
         fast = np.array(eq.ode(compiled=True, jacobian=jacobian)(x, u, p)).ravel()
         assert np.abs(fast - plain).max() < 1e-9 * np.abs(plain).max()
     assert eq.ode() is eq.ode()  # built and loaded once
@@ -142,6 +143,7 @@ def test_the_stiff_newton_matrix_is_the_jacobian_at_rest_in_equilibrium(arm, rng
     assert np.abs(As - A).max() > 1e-6 * np.abs(A).max()
 
 
+@pytest.mark.slow  # compiles the exact Jacobians once (minutes on a cold cache)
 @pytest.mark.parametrize("integrator", ["cvodes", "idas"])
 def test_every_newton_matrix_gives_the_same_run(arm, integrator):
     """The Newton matrix changes how the integrator converges, not what it converges to
