@@ -62,7 +62,8 @@ API_GROUPS = [
 #: The modules, in the order of the pipeline (chain -> energies -> lagrange -> model -> studies):
 #: each page lists the module's ``__all__``. A new module of ``flexarm`` must be placed here.
 MODULES = [
-    ("The method", ["transforms", "beams", "spec", "chain", "energies", "lagrange", "codegen"]),
+    ("The method", ["transforms", "beams", "spec", "chain", "energies", "lagrange", "equations",
+                    "codegen"]),
     ("The model and its linearisation", ["model", "outputs", "linearize", "check"]),
     ("Control", ["controllers", "references", "controller_files", "mpc"]),
     ("Simulation and studies", ["simulate", "metrics", "ptp", "compare", "sweep", "optimize",
