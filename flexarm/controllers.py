@@ -472,7 +472,7 @@ def static_input_function(model):
     """CasADi Function q_j -> the joint inputs that hold the joints at q_j at rest, with the
     modes at their static deflection under gravity (one Newton step from zero deflection:
     V is quadratic in the modes up to the shortening's small coupling)."""
-    s = model.dynamics.symbols
+    s = model.equations.symbols
     q, p = s["q"], s["p"]
     nj, fi = model.ntau, model.flexible_index
     qj = ca.SX.sym("qj", nj)
@@ -611,7 +611,8 @@ class LQGController(Controller):
         self.n_states = 2 * model.nq
         self.measurement_names = Outputs(model).labels(sensors)
         self._y = _sensor_function(model, sensors)
-        self._model_dynamics = model.dynamics
+        self._ode = model.equations.ode(compiled=True)  # the observer's prediction model
+        self._p = ca.DM(model.parameter_vector[1])
 
     def measurement(self, x):
         return self._y(x)
@@ -633,10 +634,9 @@ class LQGController(Controller):
         return self._u(xc, ref)
 
     def update(self, t, y, xc, ref):
-        ode, _ = self._model_dynamics.compiled("ode")
         # the input the drives applied (after saturation), which the plant got
         u = ref["u"] if ref.get("u") is not None else self._u(xc, ref)
-        predicted = ode(xc, u, ca.DM(self._model_dynamics.parameter_values))
+        predicted = self._ode(xc, u, self._p)
         return predicted + ca.mtimes(ca.DM(self.L), y - self._y(xc))
 
     def _details(self):

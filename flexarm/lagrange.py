@@ -6,7 +6,7 @@ import numpy as np
 
 from .equations import Equations
 
-__all__ = ["Dynamics", "derive"]
+__all__ = ["Dynamics"]
 
 
 class Dynamics:
@@ -55,13 +55,3 @@ class Dynamics:
             raise ValueError(f"kind must be 'ode' or 'implicit', not {kind!r}.")
         fun = getattr(self.equations, kind)(compiled=True)
         return fun, self.equations.compile_stats(kind)
-
-
-def derive(chain):
-    """Derive the equations of motion of a chain (parameters symbolic).
-
-    Returns
-    -------
-    flexarm.equations.Equations
-    """
-    return Equations(chain)

@@ -92,7 +92,7 @@ def _output_matrices(model, names, q, qd, tau, rigid):
     from .outputs import Outputs
 
     out = Outputs(model)
-    s = model.dynamics.symbols
+    s = model.equations.symbols
     n, nj = model.nq, model.ntau
     qs, qds, taus, p = s["q"], s["qd"], s["tau"], s["p"]
     yexpr = out.expression(names, qs, qds, s["qdd_expr"])

@@ -8,7 +8,8 @@ from scipy.linalg import eigh
 
 from .chain import Chain
 from .errors import QueryError, StateError
-from .lagrange import Dynamics, derive
+from .equations import Equations
+from .lagrange import Dynamics
 from .spec import read_model_file
 
 __all__ = ["Model", "load_model"]
@@ -79,7 +80,7 @@ class Model:
         ``explicit``, ``mass_matrix``, ``energy``, ``parametric`` with the parameters as an
         input), derived on first use and shared by models that differ only in values."""
         if self._derived is None:
-            self._derived = derive(self.chain)
+            self._derived = Equations(self.chain)
         return Dynamics(self._derived, self.chain.params.value_vector())
 
     @property
@@ -318,7 +319,7 @@ class Model:
 
     @property
     def parameter_vector(self):
-        """(names, values) of the symbolic parameters p of ``dynamics.parametric``."""
+        """(names, values) of the symbolic parameters p of ``equations.parametric``."""
         return list(self.chain.params.names), self.chain.params.value_vector()
 
 

@@ -171,7 +171,7 @@ class Outputs:
 
     def function(self, names):
         """CasADi Function (q, qd, qdd) -> y of the stacked outputs, parameters bound."""
-        s = self.model.dynamics.symbols
+        s = self.model.equations.symbols
         y = self.expression(names, s["q"], s["qd"], s["qdd"])
         y = ca.substitute(y, s["p"], ca.DM(self.model.dynamics.parameter_values))
         return ca.Function("outputs", [s["q"], s["qd"], s["qdd"]], [y], ["q", "qd", "qdd"], ["y"])
