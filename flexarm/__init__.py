@@ -9,7 +9,9 @@ The public API, by stage (user code never needs a submodule):
   :func:`trajectory_reference`; controller files :func:`load_controller`,
   :func:`controller_from_spec`;
 - simulation: :func:`simulate`, :class:`SimulationResult`;
-- studies: :func:`run_ptp`, :func:`compare`, :func:`sweep`, :func:`optimize_ptp`;
+- studies: :func:`run_ptp`, :func:`compare`, :func:`sweep`, :func:`optimize_ptp` (a thin
+  wrapper of :class:`PTPProblem` solved by :class:`Collocation` or :class:`MultipleShooting`,
+  user terms :class:`Term` and :class:`PathConstraint`);
 - errors: :class:`FlexarmError` and its subclasses.
 """
 
@@ -24,7 +26,8 @@ from .errors import (ControllerError, FlexarmError, ModelFileError, Optimization
 from .linearize import linearize
 from .model import Model, load_model
 from .mpc import MPCController, mpc
-from .optimize import Limits, Objective, PathConstraint, Trajectory, optimize_ptp
+from .optimize import (Collocation, Limits, MultipleShooting, Objective, PathConstraint,
+                       PTPProblem, Term, Trajectory, optimize_ptp)
 from .outputs import Outputs
 from .ptp import run_ptp
 from .references import Reference, shaped, smooth_ptp, step, trajectory_reference
@@ -34,11 +37,11 @@ from .sweep import cases_from_csv, grid_cases, sweep
 __version__ = "0.1.0"
 
 __all__ = [
-    "CallableController", "Controller", "ControllerError", "FlexarmError", "LQGController",
-    "LQIController", "LQRController", "Limits", "MPCController", "Model", "ModelFileError",
-    "Objective", "PathConstraint",
+    "CallableController", "Collocation", "Controller", "ControllerError", "FlexarmError", "LQGController",
+    "LQIController", "LQRController", "Limits", "MPCController", "Model", "ModelFileError", "MultipleShooting",
+    "Objective", "PTPProblem", "PathConstraint",
     "OptimizationError", "OutputError", "Outputs", "OverrideError", "PDController",
-    "Reference", "SimulationError", "SimulationResult", "StateError", "SweepError",
+    "Reference", "SimulationError", "SimulationResult", "StateError", "SweepError", "Term",
     "QueryError", "Trajectory", "__version__", "cases_from_csv", "check", "compare",
     "controller_from_spec",
     "grid_cases", "linearize", "load_controller", "load_model", "lqg", "lqi", "lqr", "mpc",

@@ -1,37 +1,41 @@
-"""Trajectory optimisation of rest-to-rest PTP manoeuvres on the full flexible model.
+"""Trajectory optimisation of PTP manoeuvres on the full flexible model.
 
-The problem (start, target, horizon, objective, limits, the models it must serve) is kept
-apart from its transcription into a nonlinear program, as rockit separates them:
+The problem (:class:`PTPProblem`: the models it must serve, start, target, horizon,
+objective, limits, constraints, the feedback inside the loop) is declared once and kept apart
+from its transcription into a nonlinear program, as rockit separates them; each method owns
+its transcription code and ``problem.solve(method)`` returns a :class:`Trajectory`:
 
-- ``Collocation(degree, scheme)``: direct collocation (Radau by default, being stiffly
+- ``Collocation(N, degree, scheme)``: direct collocation (Radau by default, being stiffly
   accurate for the kHz torsion), with the accelerations as variables and the implicit
   equations M(q) qdd = rhs(q, qd, tau) at the collocation points (no M^-1).
-- ``MultipleShooting(steps)``: each interval integrated by CasADi's implicit Radau
+- ``MultipleShooting(N, steps)``: each interval integrated by CasADi's implicit Radau
   integrator (the ``collocation`` plugin with its own Newton solver), shooting gaps closed.
 
-CasADi Opti builds the NLP and IPOPT solves it. Start and end are static equilibria of the
-flexible model under gravity (the sagged shape) at rest; after T the input holds the arm
-there. Every solution should be checked by ``flexarm.verify`` (a CVODES replay) before it
+CasADi Opti builds the NLP and IPOPT solves it. Start and end are by default static
+equilibria of the flexible model under gravity (the sagged shape) at rest; after T the input
+holds the arm there. User terms (:class:`Term`, :class:`PathConstraint`) are CasADi
+expressions of the model's named :class:`Quantities`. Every solution should be checked by ``flexarm.verify`` (a CVODES replay) before it
 is trusted.
 """
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from .codegen import compile_function
-from .errors import OptimizationError
+from .controllers import Controller
+from .errors import FlexarmError, OptimizationError
 from .io import atomic_path
 from .linearize import static_input
 from .outputs import tip_indices
 
-__all__ = ["Collocation", "MultipleShooting", "Limits", "Objective", "PathConstraint",
-           "Quantities", "optimize_ptp",
-           "Trajectory", "OptimizationError"]
+__all__ = ["Collocation", "MultipleShooting", "Transcription", "Limits", "Objective",
+           "PathConstraint", "PTPProblem", "Quantities", "Term", "optimize_ptp", "Trajectory",
+           "OptimizationError"]
 
 
 @dataclass
@@ -52,6 +56,11 @@ class Limits:
         Bound on the tip deflections ``|u|``, ``|v|``, m.
     T : tuple of float
         Bounds of a free horizon, s.
+    residual_energy : float, optional
+        Instead of ending at rest, the nominal model ends with its joints at the target and
+        at most this energy left, J (kinetic, plus the modes' strain about the static
+        equilibrium at the target: what rings on after T). For a minimum-time move with a
+        bound on its residual vibration.
     """
 
     tau: tuple = None
@@ -59,6 +68,7 @@ class Limits:
     stroke_margin: float = 0.02
     tip: float = None
     T: tuple = (0.3, 5.0)
+    residual_energy: float = None
 
     def resolved(self, model, start, target, T=None):
         """A copy with ``tau`` and ``rate`` filled in for ``model`` and checked.
@@ -84,7 +94,11 @@ class Limits:
         """
         nj = model.ntau
         names = ", ".join(model.joint_names)
-        out = Limits(**{f: getattr(self, f) for f in ("tau", "rate", "stroke_margin", "tip", "T")})
+        out = replace(self)
+        if self.residual_energy is not None and not (np.isfinite(self.residual_energy)
+                                                     and self.residual_energy >= 0):
+            raise OptimizationError(f"Limits.residual_energy must be a number of joules >= 0, "
+                                    f"got {self.residual_energy}.")
         joints = model.chain.spec["joints"]
         for key, file_key in (("tau", "tau_max"), ("rate", "rate_max")):
             value = getattr(self, key)
@@ -137,7 +151,7 @@ class Objective:
     grid cannot resolve (whose ringing the NLP would not see and the replay would). On the
     paper's PTP (N = 100) weights 0, 0.3, 1 and 3 gave residuals 1.2x, 2.9x, 20x and 118x (u)
     smaller than the LQI step's, and IPOPT converged in 93, 9, 15 and 12 iterations: 3 is the
-    default."""
+    default. ``terms`` adds the user's :class:`Term` objects (averaged over the models)."""
 
     effort: float = 1e-3
     vibration: float = 1e3
@@ -145,20 +159,25 @@ class Objective:
     twist_length: float = 0.1
     smoothness: float = 3.0
     terminal: float = 1e3  # per joule left at T in a robust design's further models
+    terms: list = field(default_factory=list)  # the user's Term objects
 
 
 class Quantities:
     """The model's named quantities at a point of the transcription, for user terms: any
     :class:`flexarm.Outputs` name that needs no accelerations (``tip_position``, the tip
-    fields, ``root_strain_<field>``, joint values and rates by name), as CasADi expressions
-    of (q, qd)."""
+    fields, ``root_strain_<field>``, joint values and rates by name, the named sensors), and
+    ``"tau"``, the input applied there, as CasADi expressions of (q, qd, tau)."""
 
-    def __init__(self, model, q, qd):
+    def __init__(self, model, q, qd, tau=None):
         from .outputs import Outputs
 
-        self._outputs, self._q, self._qd = Outputs(model), q, qd
+        self._outputs, self._q, self._qd, self._tau = Outputs(model), q, qd, tau
 
     def __getitem__(self, name):
+        if name == "tau":
+            if self._tau is None:
+                raise OptimizationError("the input 'tau' is not available in this term.")
+            return self._tau
         if self._outputs.needs_acceleration([name]):
             raise OptimizationError(f"the quantity {name!r} needs accelerations; path terms "
                                     "take positions and rates.")
@@ -167,7 +186,23 @@ class Quantities:
     @property
     def names(self):
         """The names a term may use."""
-        return [n for n in self._outputs.names if not self._outputs.needs_acceleration([n])]
+        return ["tau"] + [n for n in self._outputs.names
+                          if not self._outputs.needs_acceleration([n])]
+
+
+def _user_function(model, expression, what):
+    """CasADi Function (q, qd, tau) -> the user's expression of :class:`Quantities`, the
+    model's parameters bound; one OptimizationError sentence when it cannot be built."""
+    s = model.dynamics.symbols
+    q, qd = ca.SX.sym("q", model.nq), ca.SX.sym("qd", model.nq)
+    tau = ca.SX.sym("tau", model.ntau)
+    try:
+        expr = ca.SX(expression(Quantities(model, q, qd, tau)))
+    except (KeyError, TypeError, NotImplementedError, RuntimeError) as exc:
+        raise OptimizationError(f"the {what} cannot be built on {model.name} "
+                                f"({str(exc).strip().splitlines()[-1][:120]}).") from None
+    expr = ca.substitute(expr, s["p"], ca.DM(model.dynamics.parameter_values))
+    return ca.Function("user_term", [q, qd, tau], [ca.vec(expr)])
 
 
 @dataclass
@@ -175,7 +210,17 @@ class PathConstraint:
     """A user's path constraint ``lower <= expression(v) <= upper`` at every node and
     collocation point of the manoeuvre, ``v`` the model's named :class:`Quantities`, e.g. a
     corridor on the tip's height: ``PathConstraint(lambda v: v["tip_position"][2],
-    upper=0.49)``."""
+    upper=0.49)``.
+
+    Attributes
+    ----------
+    expression : callable
+        ``v -> CasADi expression`` (scalar or vector) of the :class:`Quantities` ``v``.
+    lower, upper : float
+        Bounds on every entry.
+    name : str
+        Named in error messages.
+    """
 
     expression: object
     lower: float = -np.inf
@@ -183,22 +228,103 @@ class PathConstraint:
     name: str = "path constraint"
 
     def function(self, model):
-        """CasADi Function (q, qd) -> the expression, the model's parameters bound."""
-        s = model.dynamics.symbols
-        q, qd = ca.SX.sym("q", model.nq), ca.SX.sym("qd", model.nq)
-        try:
-            expr = ca.SX(self.expression(Quantities(model, q, qd)))
-        except (KeyError, TypeError, NotImplementedError, RuntimeError) as exc:
-            raise OptimizationError(f"the {self.name} cannot be built on {model.name} "
-                                    f"({str(exc).strip().splitlines()[-1][:120]}).") from None
-        expr = ca.substitute(expr, s["p"], ca.DM(model.dynamics.parameter_values))
-        return ca.Function("path_constraint", [q, qd], [ca.vec(expr)])
+        """CasADi Function (q, qd, tau) -> the expression, the model's parameters bound."""
+        return _user_function(model, self.expression, self.name)
 
 
 @dataclass
-class Collocation:
-    """Direct collocation: ``degree`` points per interval, ``"radau"`` or ``"legendre"``."""
+class Term:
+    """A user's objective term, ``weight`` times the squared norm of ``expression(v)``
+    (``v`` the model's named :class:`Quantities`), integrated over the manoeuvre
+    (``at="path"``, by the transcription's own quadrature) or taken at its end
+    (``at="end"``). E.g. the tip's height kept low: ``Term(lambda v: v["tip_position"][2] -
+    0.4, weight=10)``; the tip's speed at T: ``Term(lambda v: v["tip_velocity"], at="end")``.
 
+    Attributes
+    ----------
+    expression : callable
+        ``v -> CasADi expression`` of the :class:`Quantities` ``v``.
+    weight : float
+    at : {"path", "end"}
+    name : str
+    """
+
+    expression: object
+    weight: float = 1.0
+    at: str = "path"
+    name: str = "objective term"
+
+    def __post_init__(self):
+        if self.at not in ("path", "end"):
+            raise OptimizationError(f"a Term is taken at 'path' or 'end', not {self.at!r}.")
+        if not (np.isfinite(self.weight) and self.weight >= 0):
+            raise OptimizationError(f"a Term's weight must be finite and >= 0, got {self.weight}.")
+
+    def function(self, model):
+        """CasADi Function (q, qd, tau) -> the expression, the model's parameters bound."""
+        return _user_function(model, self.expression, self.name)
+
+
+@dataclass
+class _Grid:
+    """A transcription's product for one model: the node states X (2n x N+1, unscaled), the
+    points where path constraints hold (state columns with the input applied there), the
+    quadrature ``integrate(f)`` of a row of integrands over those points, and
+    ``set_initial(at)`` to seed the variables from a guess."""
+
+    X: object
+    points: list
+    integrate: object
+    set_initial: object
+
+
+class Transcription:
+    """How a :class:`PTPProblem` becomes a nonlinear program: ``N`` intervals of
+    piecewise-constant input, the dynamics of each model imposed by :meth:`transcribe`.
+    :class:`Collocation` and :class:`MultipleShooting` are interchangeable."""
+
+    N = 50
+
+    def check(self):
+        """Refuse an ``N`` that is not a whole number >= 2."""
+        if isinstance(self.N, bool) or not isinstance(self.N, (int, np.integer)):
+            raise OptimizationError(f"N must be a whole number of intervals, got {self.N!r}.")
+        if self.N < 2:
+            raise OptimizationError("N must be at least 2 intervals.")
+
+    def transcribe(self, opti, model, U, h, scales, q_start, heavy):
+        """Impose ``model``'s dynamics under the inputs U (nj x N) on intervals of length h.
+
+        Parameters
+        ----------
+        opti : casadi.Opti
+        model : flexarm.Model
+        U : casadi.MX
+            The input on each interval.
+        h : float or casadi.MX
+        scales : ndarray
+            Displacement scales of the coordinates (the variables are scaled by them).
+        q_start : ndarray
+            The start configuration (where the equations' rows are scaled).
+        heavy : list or None
+            Where to record the equations of motion for point-by-point derivatives (None:
+            CasADi's own).
+
+        Returns
+        -------
+        _Grid
+        """
+        raise NotImplementedError
+
+
+@dataclass
+class Collocation(Transcription):
+    """Direct collocation: ``N`` intervals, ``degree`` points per interval, ``"radau"`` or
+    ``"legendre"`` (CasADi's ``collocation_points`` and ``collocation_coeff``), with the
+    accelerations as variables and the implicit equations M(q) qdd = rhs(q, qd, tau) at the
+    points (no M^-1)."""
+
+    N: int = 50
     degree: int = 3
     scheme: str = "radau"
 
@@ -206,21 +332,113 @@ class Collocation:
         if self.scheme not in ("radau", "legendre"):
             raise OptimizationError(f"the collocation scheme must be 'radau' or 'legendre', "
                                     f"not {self.scheme!r}.")
-        if int(self.degree) != self.degree or not 1 <= self.degree <= 9:
-            raise OptimizationError(f"the collocation degree must be 1 to 9, got {self.degree}.")
+        if isinstance(self.degree, bool) or not isinstance(self.degree, (int, np.integer)) \
+                or not 1 <= self.degree <= 9:
+            raise OptimizationError(f"the collocation degree must be 1 to 9, got {self.degree!r}.")
+
+    def transcribe(self, opti, model, U, h, scales, q_start, heavy):
+        """See :meth:`Transcription.transcribe`."""
+        m, N, d = model, self.N, self.degree
+        n = m.nq
+        p = ca.DM(m.dynamics.parameter_values)
+        # variables scaled to order one (unscaled, the tiny torsion of a centred payload made
+        # the NLP ill-conditioned); rates x10 and accelerations x100 of the displacements
+        S = ca.DM(np.concatenate([scales, 10 * scales]))
+        Xv, Xcv, Av = opti.variable(2 * n, N + 1), opti.variable(2 * n, N * d), opti.variable(n, N * d)
+        X = ca.repmat(S, 1, N + 1) * Xv
+        Xc = ca.repmat(S, 1, N * d) * Xcv
+        A = ca.repmat(ca.DM(100 * scales), 1, N * d) * Av
+        points, C, D, B = _collocation_coefficients(d, self.scheme)
+        # the compiled residual when IPOPT gets the point-by-point derivatives (its values only
+        # are used); CasADi's own AD needs the symbolic one (the compiled one has no exact AD)
+        implicit = (m.dynamics.compiled("implicit")[0] if heavy is not None
+                    else m.dynamics.parametric["implicit"]).map(N * d)
+        Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
+        Z = ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc)  # the points' arguments (q, qd, qdd, tau)
+        raw = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
+        # each row scaled so that its largest coefficient of the scaled accelerations is one:
+        # 1 / max_j |M_ij(q_start) a_j|. (Scaling by the diagonal alone blew the torsion rows of
+        # an offset payload up by 1e8: their inertia is tiny, their coupling is not.)
+        Mq = np.abs(np.array(m.dynamics.mass_matrix(q_start)))
+        row_scale = 1.0 / np.max(Mq * (100 * scales)[None, :], axis=1)
+        constraint = ca.vec(ca.diag(ca.DM(row_scale)) @ raw) == 0
+        opti.subject_to(constraint)
+        if heavy is not None:
+            heavy.append(_Residuals(m, Z, row_scale, constraint, raw))
+        for k in range(N):
+            pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
+            for j in range(1, d + 1):
+                xp = sum(C[r, j] * pts[r] for r in range(d + 1))
+                col = k * d + j - 1
+                opti.subject_to(xp[:n] == h * Xc[n:, col])
+                opti.subject_to(xp[n:] == h * A[:, col])
+            opti.subject_to(X[:, k + 1] == sum(D[r] * pts[r] for r in range(d + 1)))
+        U_nodes = ca.horzcat(U, U[:, -1])
+
+        def integrate(f):  # the collocation quadrature (weights B on the points)
+            return h * sum(B[j] * ca.sum2(f(Xc[:, j - 1::d], U)) for j in range(1, d + 1))
+
+        Sv = np.array(S).ravel()
+
+        def set_initial(at, T0):
+            hh = T0 / N
+            nodes = np.linspace(0, T0, N + 1)
+            q, qd, _, _ = at(nodes, np.arange(N + 1))
+            opti.set_initial(Xv, np.vstack([q, qd]) / Sv[:, None])
+            k = np.repeat(np.arange(N), d)
+            q, qd, qdd, _ = at(k * hh + np.tile(points[1:], N) * hh, k)
+            opti.set_initial(Xcv, np.vstack([q, qd]) / Sv[:, None])
+            opti.set_initial(Av, qdd / (100 * scales)[:, None])
+
+        return _Grid(X, [(X, U_nodes), (Xc, Uc)], integrate, set_initial)
 
 
 @dataclass
-class MultipleShooting:
-    """Multiple shooting: each interval integrated by ``steps`` Radau finite elements."""
+class MultipleShooting(Transcription):
+    """Multiple shooting: ``N`` intervals, each integrated by ``steps`` Radau finite
+    elements of CasADi's implicit ``collocation`` integrator (its own Newton solver), the
+    shooting gaps closed."""
 
+    N: int = 50
     steps: int = 2
+
+    def transcribe(self, opti, model, U, h, scales, q_start, heavy):
+        """See :meth:`Transcription.transcribe` (``heavy`` is unused: the integrator's
+        derivatives are CasADi's)."""
+        m, N = model, self.N
+        n, nj = m.nq, m.ntau
+        p = ca.DM(m.dynamics.parameter_values)
+        S = ca.DM(np.concatenate([scales, 10 * scales]))
+        Xv = opti.variable(2 * n, N + 1)
+        X = ca.repmat(S, 1, N + 1) * Xv
+        x, u, hs = ca.SX.sym("x", 2 * n), ca.SX.sym("u", nj), ca.SX.sym("h")
+        dae = {"x": x, "p": ca.vertcat(u, hs), "ode": hs * m.dynamics.parametric["ode"](x, u, p)}
+        F = ca.integrator("shoot", "collocation", dae, 0.0, 1.0,
+                          {"number_of_finite_elements": self.steps, "interpolation_order": 3,
+                           "collocation_scheme": "radau", "rootfinder": "newton"})
+        out = F.map(N)(x0=X[:, :-1], p=ca.vertcat(U, ca.repmat(h, 1, N)))
+        opti.subject_to(X[:, 1:] == out["xf"])
+        U_nodes = ca.horzcat(U, U[:, -1])
+
+        def integrate(f):  # the trapezoidal rule on the nodes
+            vals = f(X, U_nodes)
+            return h * (ca.sum2(vals[:, 1:-1]) + 0.5 * (vals[:, 0] + vals[:, -1]))
+
+        Sv = np.array(S).ravel()
+
+        def set_initial(at, T0):
+            q, qd, _, _ = at(np.linspace(0, T0, N + 1), np.arange(N + 1))
+            opti.set_initial(Xv, np.vstack([q, qd]) / Sv[:, None])
+
+        return _Grid(X, [(X, U_nodes)], integrate, set_initial)
 
 
 @dataclass
 class Trajectory:
     """An optimised manoeuvre: time grid, states at the interval ends, piecewise-constant
-    inputs (plus the holding input after T), IPOPT's statistics and status."""
+    inputs (plus the holding input after T), IPOPT's statistics and status. In a closed-loop
+    design ``tau`` is the feedforward (the reference's input), the reference is the first
+    model's states, and ``applied`` holds each model's input (the law's output)."""
 
     t: np.ndarray
     q: np.ndarray  # (N+1, nq) per model: list when robust
@@ -237,6 +455,8 @@ class Trajectory:
     models: list = field(default_factory=list)
     targets: list = field(default_factory=list)  # per model: the static equilibrium at the end
     metadata: dict = field(default_factory=dict)
+    closed_loop: bool = False  # the feedback was inside the NLP (sampled at the intervals)
+    applied: list = field(default_factory=list)  # closed loop: per model the input applied
 
     @property
     def target_q(self):
@@ -256,9 +476,11 @@ class Trajectory:
         robust = isinstance(self.q, list)
         meta = dict(self.metadata, status=self.status, message=self.message, T=self.T,
                     solve_s=self.solve_s, iterations=self.iterations, objective=self.objective,
-                    stats=self.stats, models=self.models, robust=robust)
+                    stats=self.stats, models=self.models, robust=robust,
+                    closed_loop=self.closed_loop)
         arrays = {"t": self.t, "tau": self.tau, "tau_hold": self.tau_hold,
-                  "q": np.array(self.q), "qd": np.array(self.qd), "targets": np.array(self.targets)}
+                  "q": np.array(self.q), "qd": np.array(self.qd), "targets": np.array(self.targets),
+                  "applied": np.array(self.applied).reshape(len(self.applied), *self.tau.shape)}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, metadata=np.array(json.dumps(meta, default=float)),
@@ -275,8 +497,10 @@ class Trajectory:
                 q, qd = list(q), list(qd)
             keys = ("status", "message", "T", "solve_s", "iterations", "objective", "stats",
                     "models")
+            applied = list(data["applied"]) if "applied" in data else []
             return Trajectory(t=data["t"], q=q, qd=qd, tau=data["tau"], tau_hold=data["tau_hold"],
                               targets=list(data["targets"]), metadata=meta,
+                              closed_loop=bool(meta.get("closed_loop", False)), applied=applied,
                               **{k: meta[k] for k in keys})
 
     def input_at(self, t):
@@ -305,188 +529,472 @@ def _collocation_coefficients(d, scheme):
     return np.append(0.0, roots), C, D.ravel(), np.append(0.0, B.ravel())
 
 
+def _endpoint(model, value, what):
+    """Joint values (rest) or ``{"q": joints, "qd": joint rates}`` as (q_j, qd_j, at_rest)."""
+    nj = model.ntau
+    if isinstance(value, dict):
+        unknown = set(value) - {"q", "qd"}
+        if unknown or "q" not in value:
+            raise OptimizationError(f"the {what} as a dict takes 'q' (and 'qd'): joint values "
+                                    f"and rates, got the keys {sorted(value)}.")
+        q, qd = value["q"], value.get("qd", np.zeros(nj))
+    else:
+        q, qd = value, np.zeros(nj)
+    try:
+        q, qd = (np.asarray(v, dtype=float).ravel() for v in (q, qd))
+    except (TypeError, ValueError):
+        raise OptimizationError(f"the {what} must be numbers.") from None
+    if q.size != nj or qd.size != nj:
+        raise OptimizationError(f"start and target must give {nj} joint values (and rates).")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+        raise OptimizationError(f"the {what} has a non-finite value.")
+    return q, qd, not np.any(qd)
+
+
+def _feedback_functions(ctrl, model):
+    """The controller's law and state update as one CasADi Function (t, x, xc, q_ref,
+    qd_ref, tau_ref, x_ref) -> (u, xc_dot), or one sentence why it has none."""
+    n, nj, nc = model.nq, model.ntau, ctrl.n_states
+    if getattr(ctrl, "states_between_samples", False) or getattr(ctrl, "kind", "") == "mpc" \
+            or type(ctrl).law is Controller.law and type(ctrl).feedback is Controller.feedback:
+        raise OptimizationError(
+            f"the controller {ctrl.name!r} cannot be put inside the NLP: its law must be a "
+            "CasADi expression of the reference it is given, its states advancing by forward "
+            "Euler over a sample (an LQI, LQR or PD; not an MPC, a continuous observer or a "
+            "Python callable).")
+    t, x, xc = ca.MX.sym("t"), ca.MX.sym("x", 2 * n), ca.MX.sym("xc", nc)
+    qr, qdr, taur, xr = (ca.MX.sym(s, k) for s, k in
+                         (("q_ref", nj), ("qd_ref", nj), ("tau_ref", nj), ("x_ref", 2 * n)))
+    ref = {"q": qr, "qd": qdr, "tau": taur, "x": xr}
+    try:
+        u = ca.MX(ctrl.law(t, x, xc, ref))
+        xcd = ca.MX(ctrl.state_derivative(t, x, xc, ref)) if nc else ca.MX.zeros(0)
+        f = ca.Function("feedback", [t, x, xc, qr, qdr, taur, xr], [u, xcd])
+    except (RuntimeError, TypeError, NotImplementedError, KeyError) as exc:
+        raise OptimizationError(f"the controller {ctrl.name!r} has no CasADi law to put inside "
+                                f"the NLP ({str(exc).strip().splitlines()[-1][:120]}).") from None
+    if f.size1_out(0) != nj:
+        raise OptimizationError(f"the controller {ctrl.name!r} gives {f.size1_out(0)} inputs, "
+                                f"{model.name} has {nj}.")
+    return f
+
+
+class PTPProblem:
+    """A point-to-point manoeuvre, declared once and solved by any :class:`Transcription`
+    (rockit's split of problem and method).
+
+    Parameters
+    ----------
+    models : flexarm.Model or list of Model
+        The arm; several (e.g. payload cases, :meth:`flexarm.Model.with_overrides`) for a
+        robust design: one feedforward input for all, the first one nominal.
+    start, target : array_like or dict
+        Joint values (n_j): rest at the static equilibrium under gravity (the sagged
+        shape); or ``{"q": joint values, "qd": joint rates}``. A moving start has its modes at
+        the static deflection with zero rates; a moving target fixes the joints and their
+        rates only (the modes free) and holds the last input after T.
+    horizon : float or "free"
+        T, s; ``"free"`` (or None) makes it a variable within ``limits.T`` (give
+        ``objective.time``; with ``limits.residual_energy`` a minimum-time move whose
+        residual vibration is bounded).
+    objective : Objective, optional
+    limits : Limits, optional
+        Drive limits; ``None`` entries are the model file's or the defaults of
+        :meth:`Limits.resolved`.
+    constraints : list of PathConstraint, optional
+        Held at every node and collocation point of every model.
+    robust : {"mean", "worst"}
+        The vibration term over several models: their mean, or the worst (an epigraph
+        variable, which keeps the NLP smooth).
+    feedback : Controller or list of Controller, optional
+        Closed-loop design: each model's input is this controller's law (one per model, or one
+        for all), sampled at the input intervals (zero-order hold, its states by forward
+        Euler, as :func:`flexarm.simulate` runs a sampled controller), following the first
+        model's trajectory with the feedforward as its reference input. Every model then ends
+        at rest at its own static equilibrium at the target, and the controller holds it
+        there (its law gives that model's holding input at T). Without feedback one
+        open-loop input serves all models: the first ends at rest, the others pay
+        ``objective.terminal`` times the energy they have left at T.
+    """
+
+    def __init__(self, models, start, target, horizon=1.5, objective=None, limits=None,
+                 constraints=None, robust="mean", feedback=None):
+        from .model import Model
+
+        models = list(models) if isinstance(models, (list, tuple)) else [models]
+        if not models or not all(isinstance(m, Model) for m in models):
+            raise OptimizationError("models must be a flexarm Model or a list of them.")
+        model = models[0]
+        if any(m.nq != model.nq or m.ntau != model.ntau for m in models):
+            raise OptimizationError("the models of a robust design must share their coordinates.")
+        self.models = models
+        self.objective = objective or Objective()
+        if not isinstance(self.objective, Objective):
+            raise OptimizationError("objective must be a flexarm.Objective.")
+        self.constraints = list(constraints or [])
+        if not all(isinstance(c, PathConstraint) for c in self.constraints):
+            raise OptimizationError("constraints must be a list of flexarm.PathConstraint.")
+        if not all(isinstance(t, Term) for t in self.objective.terms):
+            raise OptimizationError("Objective.terms must be a list of flexarm.Term.")
+        if robust not in ("mean", "worst"):
+            raise OptimizationError(f"robust must be 'mean' or 'worst', not {robust!r}.")
+        self.robust = robust
+        if horizon is None or (isinstance(horizon, str) and horizon == "free"):
+            self.T = None
+        elif isinstance(horizon, str) or isinstance(horizon, bool) or \
+                not isinstance(horizon, (int, float, np.integer, np.floating)) or \
+                not (np.isfinite(horizon) and horizon > 0):
+            raise OptimizationError(f"the horizon T must be a positive number of seconds or "
+                                    f"'free', got {horizon!r}.")
+        else:
+            self.T = float(horizon)
+        self.start = _endpoint(model, start, "start")
+        self.target = _endpoint(model, target, "target")
+        limits = limits or Limits()
+        for j, L in model.chain.prismatic:
+            for name, v in (("start", self.start[0][j]), ("target", self.target[0][j])):
+                if not limits.stroke_margin <= v <= L - limits.stroke_margin:
+                    raise OptimizationError(
+                        f"the {name} {model.chain.joints[j].name} = {v:g} m is outside the "
+                        f"stroke with its margin [{limits.stroke_margin:g}, "
+                        f"{L - limits.stroke_margin:g}] m.")
+        self.limits = limits.resolved(model, self.start[0], self.target[0], self.T)
+        if self.T is None and not self.objective.time:
+            raise OptimizationError("a free horizon needs a time weight (Objective.time > 0).")
+        self.feedback = None
+        if feedback is not None:
+            fb = list(feedback) if isinstance(feedback, (list, tuple)) else [feedback] * len(models)
+            if len(fb) != len(models):
+                raise OptimizationError(f"feedback must be one controller or one per model "
+                                        f"({len(models)}), got {len(fb)}.")
+            if not all(isinstance(c, Controller) for c in fb):
+                raise OptimizationError("feedback must be flexarm controllers.")
+            for c, m in zip(fb, models):
+                try:
+                    c.check_model(m)
+                except FlexarmError as exc:
+                    raise OptimizationError(str(exc)) from None
+            if not self.target[2]:
+                raise OptimizationError("a closed-loop design ends at rest: give the target as "
+                                        "joint values.")
+            self.feedback = fb
+            self._laws = [_feedback_functions(c, m) for c, m in zip(fb, models)]
+
+    @property
+    def closed_loop(self):
+        """True when the feedback is inside the NLP."""
+        return self.feedback is not None
+
+    def solve(self, method=None, guess=None, ipopt_options=None, derivatives="pointwise",
+              progress=False, verbose=False):
+        """Transcribe the problem by ``method`` and solve it with IPOPT.
+
+        Parameters
+        ----------
+        method : Transcription, optional
+            :class:`Collocation` (default ``Collocation(50)``) or :class:`MultipleShooting`.
+        guess : Trajectory, optional
+            An earlier solution (e.g. on a coarser grid) as the initial guess, interpolated
+            onto this grid; by default a smoothstep from rest to rest.
+        ipopt_options : dict, optional
+            Passed to IPOPT through CasADi (e.g. ``{"ipopt.max_iter": 200}``).
+        derivatives : {"pointwise", "casadi"}
+            ``"pointwise"`` gives IPOPT the equations' Jacobian and Hessian assembled from
+            symbolic per-point derivatives (collocation only); ``"casadi"`` leaves them to
+            CasADi (same values, a check).
+        progress : bool
+            IPOPT's iterations as a progress bar (tqdm).
+        verbose : bool
+            IPOPT's own output.
+
+        Returns
+        -------
+        Trajectory
+            ``status`` ``"ok"`` only when IPOPT reports Solve_Succeeded.
+        """
+        method = method if method is not None else Collocation()
+        if not isinstance(method, Transcription):
+            raise OptimizationError(f"the method must be a Collocation or a MultipleShooting, "
+                                    f"not {type(method).__name__}.")
+        method.check()
+        if derivatives not in ("pointwise", "casadi"):
+            raise OptimizationError(f"derivatives must be 'pointwise' or 'casadi', not "
+                                    f"{derivatives!r}.")
+        if guess is not None and not isinstance(guess, Trajectory):
+            raise OptimizationError(f"the guess must be a Trajectory, not {type(guess).__name__}.")
+        N, models, objective, limits = method.N, self.models, self.objective, self.limits
+        model = models[0]
+        nj, n = model.ntau, model.nq
+        free_T = self.T is None
+        needed = (2 * n if self.target[2] else 2 * nj) - (1 if free_T else 0)
+        if nj * N < needed:
+            raise OptimizationError(
+                f"too few intervals: the end fixes {needed} values, which {N} intervals of {nj} "
+                f"inputs cannot meet; use N >= {int(np.ceil(needed / nj))}.")
+        tau_max = np.asarray(limits.tau, float)
+        bound = tau_max[:, None] @ np.ones((1, N))
+        opti = ca.Opti()
+        Tv = opti.variable() if free_T else self.T
+        T0 = self.T
+        if free_T:
+            opti.subject_to(opti.bounded(limits.T[0], Tv, limits.T[1]))
+            T0 = guess.T if guess is not None else 0.5 * sum(limits.T)
+            opti.set_initial(Tv, T0)
+        h = Tv / N
+        U = opti.variable(nj, N)
+        opti.subject_to(opti.bounded(-bound, U, bound))
+        heavy = [] if derivatives == "pointwise" else None
+        (qs0, qds0, _), (qsT, qdsT, rest_end) = self.start, self.target
+        cases, vib_terms, user = [], [], 0
+        hold = None
+        if self.closed_loop:
+            hold = opti.variable(nj)  # the feedforward after T (the reference's holding input)
+            opti.subject_to(opti.bounded(-tau_max, hold, tau_max))
+        for i, m in enumerate(models):
+            q0, tau0 = _rest_state(m, qs0)
+            qT, tauT = _rest_state(m, qsT)
+            x0 = np.concatenate([q0, np.r_[qds0, np.zeros(n - nj)]])
+            if hold is None and i == 0:
+                hold = ca.DM(tauT) if rest_end else U[:, -1]
+            Ui = U
+            if self.closed_loop:
+                Ui = opti.variable(nj, N)  # the input the drives apply: the controller's law
+                opti.subject_to(opti.bounded(-bound, Ui, bound))
+            grid = method.transcribe(opti, m, Ui, h, _scales(m, np.array([q0, qT])), q0, heavy)
+            X = grid.X
+            opti.subject_to(X[:, 0] == x0)
+            vib = grid.integrate(lambda Z, Uz, m=m: _vibration_rate(m, Z, objective))
+            if self.closed_loop:
+                self._close_loop(opti, i, m, X, Ui, U, hold, cases, h, N, x0, qT, tauT, Tv)
+                opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(n)]))
+            elif i == 0 or not rest_end:
+                if not rest_end:  # a moving end: its joints and their rates
+                    opti.subject_to(X[:nj, -1] == qsT)
+                    opti.subject_to(X[n:n + nj, -1] == qdsT)
+                elif limits.residual_energy is not None:  # near rest: what rings on, bounded
+                    opti.subject_to(X[:nj, -1] == qsT)
+                    opti.subject_to(_energy_left(m, X[:, -1], qT) <= limits.residual_energy)
+                else:
+                    opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(n)]))
+            else:
+                # one open-loop input cannot bring arms of different inertia to rest at the
+                # same joint values (J1 qdd = J2 qdd' = tau has no common solution), so only
+                # the first (nominal) model must end at rest; the others pay for what is left
+                vib = vib + objective.terminal * _energy_left(m, X[:, -1], qT)
+            for Z, Uz in grid.points:
+                _path_constraints(opti, m, Z, Uz, limits, self.constraints)
+            for term in objective.terms:
+                f = term.function(m)
+                if term.at == "path":
+                    value = grid.integrate(lambda Z, Uz, f=f: ca.sum1(
+                        f.map(Z.shape[1])(Z[:n, :], Z[n:, :], Uz) ** 2))
+                else:
+                    value = ca.sumsqr(f(X[:n, -1], X[n:, -1], Ui[:, -1]))
+                user = user + term.weight * value / len(models)
+            cases.append((m, X, q0, qT, tau0, tauT, Ui))
+            vib_terms.append(vib)
+            at = _guess(m, guess, i, q0, qT, tau0, tauT, T0, N)
+            grid.set_initial(at, T0)
+            tau_guess = at(np.linspace(0, T0, N + 1)[:-1] + 0.5 * T0 / N, np.arange(N))[3]
+            opti.set_initial(U, tau_guess)
+            if self.closed_loop:
+                opti.set_initial(Ui, tau_guess)
+        if self.closed_loop:
+            opti.set_initial(hold, cases[0][5])
+        if self.robust == "worst" and len(vib_terms) > 1:
+            vib = opti.variable()  # epigraph of the worst vibration
+            opti.subject_to(ca.vertcat(*vib_terms) <= vib)
+            opti.set_initial(vib, 0.0)
+        else:
+            vib = sum(vib_terms) / len(vib_terms)
+        J = objective.effort * ca.sumsqr(U / tau_max[:, None]) * h + objective.vibration * vib \
+            + user
+        if objective.smoothness:
+            steps = ca.horzcat(U[:, 0] - cases[0][4], ca.diff(U, 1, 1), hold - U[:, -1])
+            J = J + objective.smoothness * ca.sumsqr(steps / tau_max[:, None]) / h
+        if free_T:
+            J = J + objective.time * Tv
+        opti.minimize(J)
+        return self._run(opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress,
+                         verbose, free_T)
+
+    def _close_loop(self, opti, i, m, X, Ui, U, hold, cases, h, N, x0, qT, tauT, Tv):
+        """Model i's input is the sampled law following the first model's node states, with
+        the feedforward U as the reference's input; its states by forward Euler; at T the law
+        gives the model's holding input (so that it stays at rest)."""
+        n, nj = m.nq, m.ntau
+        law, ctrl = self._laws[i], self.feedback[i]
+        nc = ctrl.n_states
+        Xr = X if i == 0 else cases[0][1]
+        xc0 = np.asarray(ctrl.initial_state(x0), float).ravel()
+        if nc:
+            Xcv = opti.variable(nc, N + 1)
+            Xc = 1e-2 * Xcv  # integrals of joint errors: rad s, about 1e-2
+            opti.set_initial(Xcv, np.repeat(xc0[:, None] / 1e-2, N + 1, axis=1))
+            opti.subject_to(Xc[:, 0] == xc0)
+        else:
+            Xc = ca.MX.zeros(0, N + 1)
+        t = ca.linspace(ca.MX(0), Tv, N + 1).T if isinstance(Tv, ca.MX) else \
+            ca.DM(np.linspace(0, Tv, N + 1)).T
+        u, xcd = law.map(N)(t[:, :N], X[:, :N], Xc[:, :N], Xr[:nj, :N], Xr[n:n + nj, :N], U,
+                            Xr[:, :N])
+        opti.subject_to(Ui == u)
+        if nc:
+            opti.subject_to(Xc[:, 1:] == Xc[:, :N] + h * xcd)
+        q_end = cases[0][3] if i else qT
+        u_end, _ = law(t[:, N], X[:, N], Xc[:, N], q_end[:nj], np.zeros(nj), hold,
+                       np.concatenate([q_end, np.zeros(n)]))
+        opti.subject_to(u_end == tauT)
+
+    def _run(self, opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress, verbose,
+             free_T):
+        options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6,
+                   "ipopt.print_level": 5 if verbose else 0, "print_time": False,
+                   "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
+        if heavy:
+            options.update(_pointwise_derivatives(opti, heavy))
+        options.update(ipopt_options or {})
+        opti.solver("ipopt", options)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(desc="IPOPT iterations", unit=" it", leave=False)
+            opti.callback(lambda i: bar.update(1))
+        t0 = time.perf_counter()
+        from .interrupts import raise_if_interrupted, recording  # Ctrl-C is no failure
+
+        raise_if_interrupted()  # a Ctrl-C that CasADi swallowed during the NLP build
+        with recording() as sigint:
+            try:
+                sol = opti.solve()
+                ok, getter = True, sol.value
+            except RuntimeError:
+                ok, getter = False, opti.debug.value
+        if sigint.interrupted:  # IPOPT stopped by Ctrl-C: an interrupt, not "did not converge"
+            raise KeyboardInterrupt
+        solve_s = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+            opti.callback()
+        stats = opti.stats()
+        converged = ok and stats.get("return_status") == "Solve_Succeeded"
+        status = "ok" if converged else "not_converged"
+        message = stats.get("return_status", "")
+        if status != "ok":
+            message = _explain(message)
+        Tval = float(getter(Tv)) if free_T else float(self.T)
+        nj = self.models[0].ntau
+        qs, qds, applied = [], [], []
+        for m, X, *_, Ui in cases:
+            Xv = np.array(getter(X))
+            qs.append(Xv[: m.nq].T)
+            qds.append(Xv[m.nq:].T)
+            applied.append(np.array(getter(Ui)).reshape(nj, N).T)
+        one = len(qs) == 1
+        return Trajectory(
+            t=np.linspace(0, Tval, N + 1), q=qs[0] if one else qs, qd=qds[0] if one else qds,
+            tau=np.array(getter(U)).reshape(nj, N).T,
+            tau_hold=np.array(hold if isinstance(hold, ca.DM) else getter(hold)).ravel(), T=Tval, status=status, message=message,
+            solve_s=solve_s, iterations=int(stats.get("iter_count", -1)),
+            objective=float(getter(J)),
+            stats={k: stats[k] for k in stats if k in ("return_status", "iter_count", "success")
+                   or k.startswith(("t_wall_nlp", "n_call_nlp"))},
+            models=[m.name for m in self.models], targets=[c[3] for c in cases],
+            closed_loop=self.closed_loop, applied=applied if self.closed_loop else [])
+
+
+def _method(transcription, N):
+    """The transcription of :func:`optimize_ptp`: a name or a method object, with ``N``."""
+    if isinstance(transcription, Transcription):
+        return replace(transcription, N=N)
+    named = {"collocation": Collocation, "multiple_shooting": MultipleShooting}
+    if transcription not in named:
+        raise OptimizationError(f"transcription must be 'collocation' or 'multiple_shooting' "
+                                f"(or a Collocation / MultipleShooting), not {transcription!r}.")
+    return named[transcription](N=N)
+
+
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                  transcription="collocation", cases=None, models=None, robust="mean",
                  ipopt_options=None, derivatives="pointwise", warm_start=None, progress=False,
-                 verbose=False, constraints=None):
-    """Optimise the joint inputs of a rest-to-rest manoeuvre on the full flexible model.
+                 verbose=False, constraints=None, feedback=None):
+    """Optimise the joint inputs of a manoeuvre on the full flexible model: a thin wrapper of
+    :class:`PTPProblem` and :meth:`PTPProblem.solve`.
 
     Parameters
     ----------
     model : flexarm.Model
-    start, target : array_like
-        Joint values (n_j); the modes start and end at the static deflection under gravity.
+    start, target : array_like or dict
+        As for :class:`PTPProblem` (joint values: rest at the static equilibrium).
     T : float or None
-        Horizon, s; ``None`` makes it free within ``limits.T`` (add ``objective.time``).
+        Horizon, s; ``None`` makes it free within ``limits.T``.
     N : int
         Intervals of piecewise-constant input.
     objective : Objective, optional
     limits : Limits, optional
     transcription : "collocation", "multiple_shooting", Collocation or MultipleShooting
-        ``"collocation"`` is ``Collocation(3, "radau")``; ``"multiple_shooting"`` is
-        ``MultipleShooting()``.
+        A name (``Collocation(N)``, ``MultipleShooting(N)``) or a method object (its ``N``
+        replaced by this ``N``).
     cases : list of dict, optional
-        Robust design: one input history for copies of ``model`` with these overrides each,
-        given as for :func:`flexarm.sweep` (e.g. ``[{"payload.offset": [0, -0.07, 0]}, ...]``).
+        Robust design: copies of ``model`` with these overrides each, as for
+        :func:`flexarm.sweep` (e.g. ``[{"payload.offset": [0, -0.07, 0]}, ...]``).
     models : list of Model, optional
         The same with the models given directly (``cases`` and ``models`` exclusive).
     robust : {"mean", "worst"}
-        The vibration term of a robust design: the mean over the models, or the worst (as an
-        epigraph variable, which keeps the NLP smooth). The first model ends at rest at the
-        target; the others add ``objective.terminal`` times their energy left at T.
     ipopt_options : dict, optional
-        Passed to IPOPT through CasADi (e.g. ``{"ipopt.max_iter": 200}``).
     derivatives : {"pointwise", "casadi"}
-        ``"pointwise"`` (default) gives IPOPT the equations' Jacobian and Hessian assembled from
-        symbolic per-point derivatives, about 7x cheaper than CasADi's own sweeps on the
-        mapped residual; ``"casadi"`` leaves them to CasADi (same values, a check).
     warm_start : Trajectory, optional
-        An earlier solution of the same problem (e.g. on a coarser grid) as the initial guess,
-        interpolated onto this grid; by default a smooth rest-to-rest path.
-    progress : bool
-        Show IPOPT's iterations as a progress bar (tqdm).
+        The initial guess (see :meth:`PTPProblem.solve`).
+    progress, verbose : bool
     constraints : list of PathConstraint, optional
-        The user's path constraints on the model's named quantities (positions and rates),
-        at every node and collocation point of every model.
+    feedback : Controller or list of Controller, optional
+        A closed-loop design (see :class:`PTPProblem`).
 
     Returns
     -------
     Trajectory
     """
-    objective = objective or Objective()
-    constraints = list(constraints or [])
-    if not all(isinstance(c, PathConstraint) for c in constraints):
-        raise OptimizationError("constraints must be a list of flexarm.PathConstraint.")
-    limits = limits or Limits()
-    transcription = _transcription(transcription)
     if cases is not None and models is not None:
         raise OptimizationError("give the robust design's cases or its models, not both.")
     if cases is not None:
         models = [model.with_overrides(c) for c in cases]
     models = list(models) if models else [model]
-    if robust not in ("mean", "worst"):
-        raise OptimizationError(f"robust must be 'mean' or 'worst', not {robust!r}.")
-    if derivatives not in ("pointwise", "casadi"):
-        raise OptimizationError(f"derivatives must be 'pointwise' or 'casadi', not {derivatives!r}.")
-    if T is not None and not (np.isfinite(T) and T > 0):
-        raise OptimizationError(f"the horizon T must be a positive number of seconds, got {T}.")
-    nj = model.ntau
-    start, target = np.asarray(start, float), np.asarray(target, float)
-    if start.size != nj or target.size != nj:
-        raise OptimizationError(f"start and target must give {nj} joint values.")
-    if isinstance(N, bool) or not isinstance(N, (int, np.integer)):
-        raise OptimizationError(f"N must be a whole number of intervals, got {N!r}.")
-    if N < 2:
-        raise OptimizationError("N must be at least 2 intervals.")
-    for j, L in model.chain.prismatic:
-        for name, v in (("start", start[j]), ("target", target[j])):
-            if not limits.stroke_margin <= v <= L - limits.stroke_margin:
-                raise OptimizationError(
-                    f"the {name} {model.chain.joints[j].name} = {v:g} m is outside the stroke "
-                    f"with its margin [{limits.stroke_margin:g}, {L - limits.stroke_margin:g}] m.")
-    limits = limits.resolved(model, start, target, T)
-    needed = 2 * model.nq - (1 if T is None else 0)
-    if nj * N < needed:
-        raise OptimizationError(
-            f"too few intervals: reaching rest at the target fixes {needed} end values "
-            f"(2 x {model.nq} coordinates), which {N} intervals of {nj} inputs cannot meet; use "
-            f"N >= {int(np.ceil(needed / nj))}.")
-    tau_max = np.asarray(limits.tau, float)
-    opti = ca.Opti()
-    free_T = T is None
-    Tv = opti.variable() if free_T else T
-    T0 = T  # the horizon of the initial guess
-    if free_T:
-        opti.subject_to(opti.bounded(limits.T[0], Tv, limits.T[1]))
-        T0 = warm_start.T if isinstance(warm_start, Trajectory) else 0.5 * sum(limits.T)
-        opti.set_initial(Tv, T0)
-    h = Tv / N
-    U = opti.variable(nj, N)
-    opti.subject_to(opti.bounded(-tau_max[:, None] @ np.ones((1, N)), U,
-                                 tau_max[:, None] @ np.ones((1, N))))
-    vib_terms, effort = [], ca.sumsqr(U / tau_max[:, None]) * h
-    trajectories, heavy = [], []
-    for m in models:
-        q0, tau0 = _rest_state(m, start)
-        qT, tauT = _rest_state(m, target)
-        X, vib, guess_vars = _transcribe(opti, m, transcription, U, h, N, q0, objective, limits,
-                                         heavy if derivatives == "pointwise" else None,
-                                         rest=np.array([q0, qT]), constraints=constraints)
-        opti.subject_to(X[:, 0] == np.concatenate([q0, np.zeros(m.nq)]))
-        if not trajectories:
-            opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(m.nq)]))
-        else:
-            # one input cannot bring two arms of different inertia to rest at the same joint
-            # values (J1 qdd = J2 qdd' = tau has no common solution), so only the first
-            # (nominal) model must end at rest; the others pay for what is left at T
-            vib = vib + objective.terminal * _energy_left(m, X[:, -1], qT)
-        trajectories.append((m, X, q0, qT, tau0, tauT))
-        vib_terms.append(vib)
-        _set_initial(opti, guess_vars, U, N, T0, _guess(m, warm_start, len(trajectories) - 1,
-                                                     q0, qT, tau0, tauT, T0, N))
-    if robust == "worst" and len(vib_terms) > 1:
-        vib = opti.variable()  # epigraph of the worst vibration
-        opti.subject_to(ca.vertcat(*vib_terms) <= vib)
-        opti.set_initial(vib, 0.0)
-    else:
-        vib = sum(vib_terms) / len(vib_terms)
-    J = objective.effort * effort + objective.vibration * vib
-    if objective.smoothness:
-        *_, hold_start, hold_end = trajectories[0]  # the nominal model's holding inputs
-        steps = ca.horzcat(U[:, 0] - hold_start, ca.diff(U, 1, 1), hold_end - U[:, -1])
-        J = J + objective.smoothness * ca.sumsqr(steps / tau_max[:, None]) / h
-    if free_T:
-        J = J + objective.time * Tv
-    opti.minimize(J)
-    options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6, "ipopt.print_level": 5 if verbose else 0,
-               "print_time": False, "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
-    if heavy:
-        options.update(_pointwise_derivatives(opti, heavy))
-    options.update(ipopt_options or {})
-    opti.solver("ipopt", options)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    problem = PTPProblem(models, start, target, "free" if T is None else T, objective, limits,
+                         constraints, robust, feedback)
+    return problem.solve(_method(transcription, N), guess=warm_start,
+                         ipopt_options=ipopt_options, derivatives=derivatives, progress=progress,
+                         verbose=verbose)
 
-        bar = tqdm(desc="IPOPT iterations", unit=" it", leave=False)
-        opti.callback(lambda i: bar.update(1))
-    t0 = time.perf_counter()
-    from .interrupts import raise_if_interrupted, recording  # issue 12: Ctrl-C is no failure
 
-    raise_if_interrupted()  # a Ctrl-C that CasADi swallowed during the NLP build
-    with recording() as sigint:
-        try:
-            sol = opti.solve()
-            ok, getter = True, sol.value
-        except RuntimeError:
-            ok, getter = False, opti.debug.value
-    if sigint.interrupted:  # IPOPT stopped by Ctrl-C: an interrupt, not "did not converge"
-        raise KeyboardInterrupt
-    solve_s = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
-        opti.callback()
-    stats = opti.stats()
-    converged = ok and stats.get("return_status") == "Solve_Succeeded"
-    status = "ok" if converged else "not_converged"
-    message = stats.get("return_status", "")
-    if status != "ok":
-        message = _explain(message)
-    Tval = float(getter(Tv)) if free_T else float(T)
-    qs, qds = [], []
-    for m, X, *_ in trajectories:
-        Xv = np.array(getter(X))
-        qs.append(Xv[: m.nq].T)
-        qds.append(Xv[m.nq:].T)
-    tauT = trajectories[0][5]
-    return Trajectory(
-        t=np.linspace(0, Tval, N + 1), q=qs[0] if len(qs) == 1 else qs,
-        qd=qds[0] if len(qds) == 1 else qds, tau=np.array(getter(U)).T.reshape(N, nj),
-        tau_hold=tauT, T=Tval, status=status, message=message, solve_s=solve_s,
-        iterations=int(stats.get("iter_count", -1)), objective=float(getter(J)),
-        stats={k: stats[k] for k in stats if k in ("return_status", "iter_count", "success")
-               or k.startswith(("t_wall_nlp", "n_call_nlp"))},
-        models=[m.name for m in models], targets=[tr[3] for tr in trajectories])
+def _path_constraints(opti, m, Z, Uz, limits, constraints):
+    """Rate, stroke, tip and the user's bounds at the columns of Z (states), Uz (inputs)."""
+    n, nj = m.nq, m.ntau
+    rate = np.asarray(limits.rate, float)
+    for j in range(nj):
+        opti.subject_to(opti.bounded(-rate[j], Z[n + j, :], rate[j]))
+    for j, L in m.chain.prismatic:
+        opti.subject_to(opti.bounded(limits.stroke_margin, Z[j, :], L - limits.stroke_margin))
+    if limits.tip is not None:
+        g = tip_indices(m)
+        for k in ("u", "v"):
+            if g[k]:
+                tip = sum(Z[i, :] for i in g[k])
+                opti.subject_to(opti.bounded(-limits.tip, tip, limits.tip))
+    for c in constraints:  # the user's, at every point
+        values = c.function(m).map(Z.shape[1])(Z[:n, :], Z[n:, :], Uz)
+        opti.subject_to(opti.bounded(c.lower, values, c.upper))
+
+
+def _vibration_rate(m, Z, objective):
+    """u_dot^2 + v_dot^2 + (l_phi phi_dot)^2 of the tip at the columns of Z (a row)."""
+    n = m.nq
+    u, v, phi = _tip_rates(m, [Z[n + i, :] for i in range(n)])
+    out = ca.MX.zeros(1, Z.shape[1])
+    for x, w in ((u, 1.0), (v, 1.0), (phi, objective.twist_length**2)):
+        if not isinstance(x, int):
+            out = out + w * x**2
+    return out
 
 
 def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
@@ -521,31 +1029,6 @@ def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
         tau = np.array([warm.input_at(x) if x < warm.T else warm.tau[-1] for x in tw]).T
         return q, qd * warm.T / T0, qdd * warm.T / T0, tau
     return at
-
-
-def _set_initial(opti, guess_vars, U, N, T0, at):
-    h = T0 / N
-    nodes = np.linspace(0, T0, N + 1)
-    Xv, S = guess_vars["nodes"]
-    q, qd, _, _ = at(nodes, np.arange(N + 1))
-    opti.set_initial(Xv, np.vstack([q, qd]) / S[:, None])
-    if "collocation" in guess_vars:
-        Xcv, S, Av, Sa, roots = guess_vars["collocation"]
-        k = np.repeat(np.arange(N), len(roots))
-        q, qd, qdd, _ = at(k * h + np.tile(roots, N) * h, k)
-        opti.set_initial(Xcv, np.vstack([q, qd]) / S[:, None])
-        opti.set_initial(Av, qdd / Sa[:, None])
-    opti.set_initial(U, at(nodes[:-1] + 0.5 * h, np.arange(N))[3])
-
-
-def _transcription(tr):
-    if isinstance(tr, (Collocation, MultipleShooting)):
-        return tr
-    named = {"collocation": Collocation, "multiple_shooting": MultipleShooting}
-    if tr not in named:
-        raise OptimizationError(f"transcription must be 'collocation' or 'multiple_shooting' "
-                                f"(or a Collocation / MultipleShooting), not {tr!r}.")
-    return named[tr]()
 
 
 def _explain(status):
@@ -590,99 +1073,6 @@ def _scales(m, rest):
     qs[m.flexible_index] = 1e-2
     qs[idx["phi"]] = 1e-4
     return np.maximum(qs, np.max(np.abs(rest), axis=0))
-
-
-def _transcribe(opti, m, tr, U, h, N, q0, objective, limits, heavy, rest, constraints=()):
-    n, nj = m.nq, m.ntau
-    p = ca.DM(m.dynamics.parameter_values)
-    # variables scaled to order one by the displacement scales of _scales (unscaled, the tiny
-    # torsion of a centred payload made the NLP ill-conditioned); rates x10 and accelerations
-    # x100 of those
-    qs = _scales(m, rest)
-    S = ca.DM(np.concatenate([qs, 10 * qs]))
-    Xv = opti.variable(2 * n, N + 1)
-    X = ca.repmat(S, 1, N + 1) * Xv
-    lengths = m.chain.prismatic
-    rate = np.asarray(limits.rate, float)
-    user = [(c, c.function(m)) for c in constraints]
-
-    def path_constraints(Z):
-        for j in range(nj):
-            opti.subject_to(opti.bounded(-rate[j], Z[n + j, :], rate[j]))
-        for j, L in lengths:
-            opti.subject_to(opti.bounded(limits.stroke_margin, Z[j, :], L - limits.stroke_margin))
-        if limits.tip is not None:
-            g = tip_indices(m)
-            for k in ("u", "v"):
-                if g[k]:
-                    tip = sum(Z[i, :] for i in g[k])
-                    opti.subject_to(opti.bounded(-limits.tip, tip, limits.tip))
-        for c, f in user:  # the user's terms, at every point
-            values = f.map(Z.shape[1])(Z[:n, :], Z[n:, :])
-            opti.subject_to(opti.bounded(c.lower, values, c.upper))
-
-    def vibration_rate(Z):
-        u, v, phi = _tip_rates(m, [Z[n + i, :] for i in range(n)])
-        return ca.sumsqr(u) + ca.sumsqr(v) + objective.twist_length**2 * ca.sumsqr(phi)
-
-    path_constraints(X)
-    guess_vars = {"nodes": (Xv, np.array(S).ravel())}
-    if isinstance(tr, Collocation):
-        d = tr.degree
-        points, C, D, B = _collocation_coefficients(d, tr.scheme)
-        Xcv = opti.variable(2 * n, N * d)
-        Xc = ca.repmat(S, 1, N * d) * Xcv
-        Av = opti.variable(n, N * d)
-        A = ca.repmat(ca.DM(100 * qs), 1, N * d) * Av
-        guess_vars["collocation"] = (Xcv, np.array(S).ravel(), Av, 100 * qs, points[1:])
-        # the compiled residual when IPOPT gets the point-by-point derivatives (its values only
-        # are used); CasADi's own AD needs the symbolic one (the compiled one has no exact AD)
-        implicit = (m.dynamics.compiled("implicit")[0] if heavy is not None
-                    else m.dynamics.parametric["implicit"]).map(N * d)
-        Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
-        Z = ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc)  # the points' arguments (q, qd, qdd, tau)
-        raw = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
-        # each row scaled so that its largest coefficient of the scaled accelerations is one:
-        # 1 / max_j |M_ij(q0) a_j| with a_j the acceleration scales. (Scaling by the diagonal
-        # alone blew the torsion rows of an offset payload up by 1e8: their inertia is tiny,
-        # their coupling to bending through the payload is not.)
-        Mq0 = np.abs(np.array(m.dynamics.mass_matrix(q0)))
-        row_scale = 1.0 / np.max(Mq0 * (100 * qs)[None, :], axis=1)
-        res = ca.diag(ca.DM(row_scale)) @ raw
-        constraint = ca.vec(res) == 0
-        opti.subject_to(constraint)
-        if heavy is not None:
-            heavy.append(_Residuals(m, Z, row_scale, constraint, raw))
-        for k in range(N):
-            pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
-            for j in range(1, d + 1):
-                xp = sum(C[r, j] * pts[r] for r in range(d + 1))
-                col = k * d + j - 1
-                opti.subject_to(xp[:n] == h * Xc[n:, col])
-                opti.subject_to(xp[n:] == h * A[:, col])
-            end = sum(D[r] * pts[r] for r in range(d + 1))
-            opti.subject_to(X[:, k + 1] == end)
-        path_constraints(Xc)
-        # the vibration integral by the collocation quadrature (weights B on the points)
-        rates = []
-        for j in range(1, d + 1):
-            rates.append(B[j] * vibration_rate(Xc[:, j - 1::d]))
-        vib = h * sum(rates)
-    else:
-        x = ca.SX.sym("x", 2 * n)
-        u = ca.SX.sym("u", nj)
-        hs = ca.SX.sym("h")
-        f = m.dynamics.parametric["ode"](x, u, p)
-        dae = {"x": x, "p": ca.vertcat(u, hs), "ode": hs * f}
-        F = ca.integrator("shoot", "collocation", dae, 0.0, 1.0,
-                          {"number_of_finite_elements": tr.steps, "interpolation_order": 3,
-                           "collocation_scheme": "radau", "rootfinder": "newton"})
-        Fm = F.map(N)
-        out = Fm(x0=X[:, :-1], p=ca.vertcat(U, ca.repmat(h, 1, N)))
-        opti.subject_to(X[:, 1:] == out["xf"])
-        # trapezoidal vibration integral on the shooting nodes
-        vib = h * (vibration_rate(X[:, 1:-1]) + 0.5 * vibration_rate(X[:, [0, -1]]))
-    return X, vib, guess_vars
 
 
 @dataclass

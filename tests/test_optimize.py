@@ -229,7 +229,7 @@ def test_bad_problem_arguments_are_named():
         with pytest.raises(OptimizationError, match=match):
             optimize_ptp(model, START, TARGET, **{"N": 4, **kw})
     with pytest.raises(OptimizationError, match="scheme"):
-        Collocation(3, "gauss")
+        Collocation(degree=3, scheme="gauss")
     with pytest.raises(OptimizationError, match="too few intervals.*N >= 4"):
         optimize_ptp(load_model("spherical_rrp", ONE_MODE), START, TARGET, N=3)
 
