@@ -347,6 +347,7 @@ def cmd_optimize(args):
         result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                                  objective=objective, limits=limits, cases=cases,
                                  robust=args.robust, hold=args.hold,
+                                 closed_loop=args.closed_loop,
                                  warm_start=_warm_start(args.warm_start),
                                  progress=not args.json, out=out)
         files = write_results(result, out)
@@ -355,7 +356,9 @@ def cmd_optimize(args):
             "lqi_residual_tip", "tracking_residual_tip", "improvement", "peak_tip",
             "lqi_peak_tip", "peak_tau", "lqi_peak_tau")
     if args.json:
-        _print_json({k: s.get(k) for k in keys} | {"out": str(out), "files": files})
+        _print_json({k: s.get(k) for k in keys} | {"cases": s.get("case_results", []),
+                                                   "closed_loop": args.closed_loop,
+                                                   "out": str(out), "files": files})
     else:
         print(f"{s['model']}: {s['status']} ({s['message']}); IPOPT {s['nlp_iterations']} "
               f"iterations in {s['solve_s']:.1f} s; results in {out}")
@@ -536,6 +539,9 @@ def build_parser():
                         "--offset (an offset payload rarely converges otherwise)")
     p.add_argument("--robust", choices=("mean", "worst"), default="mean",
                    help="robust vibration term over the offsets (default mean)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="put the controller file's LQI (designed on each payload) inside the "
+                        "NLP: each offset transcribed in closed loop, replayed so")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
                    help="input bounds, one per joint, N m or N (default: the model file's "
                         "joints.tau_max, else 3x the static load plus the input for the "

@@ -44,7 +44,7 @@ def _worst(dicts):
 def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, T=1.5, N=100,
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
-                    progress=False, out=None, run_id=None):
+                    progress=False, out=None, run_id=None, closed_loop=False):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
@@ -56,6 +56,11 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     from, or a dict of model overrides: the same problem is first solved on the model with
     them and its solution is the start (``{"payload.offset": [0, 0, 0]}``: an offset payload
     rarely converges from the default guess, from the centred solution it does).
+
+    With ``closed_loop`` the LQI designed on each model is inside the NLP (a closed-loop
+    design, :class:`~flexarm.PTPProblem`'s ``feedback``): every case is transcribed under its
+    own LQI, sampled at the input intervals and following the nominal case's path with the
+    optimised input as feedforward, and every replay closes the same loop.
 
     With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
     ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
@@ -88,8 +93,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     elif warm_start is not None:
         raise FlexarmError("warm_start must be None, a dict of model overrides or a Trajectory, "
                            f"not {type(warm_start).__name__}.")
+    feedback = ctrls if closed_loop else None
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
-                        robust=robust, warm_start=warm, **kw)
+                        robust=robust, warm_start=warm, feedback=feedback, **kw)
     base = {
         "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,
@@ -98,6 +104,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "start": list(spec["start"]), "target": list(spec["target"]),
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
+        "closed_loop": bool(closed_loop),
         "objective": dict({k: v for k, v in asdict(objective).items() if k != "terms"},
                           terms=[t.name for t in objective.terms]),
         "limits": asdict(limits),
@@ -119,7 +126,8 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     failure = None
     with recording() as sigint:  # Ctrl-C swallowed by CVODES in the replay is an interrupt
         try:
-            checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
+            checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i,
+                             feedback=c if closed_loop else None)
                       for i, (m, c) in enumerate(zip(models, ctrls))]
         except KeyboardInterrupt:
             raise
@@ -153,6 +161,12 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "lqi_peak_tau": np.max([r["peak_tau"] for r in lqis], axis=0).tolist(),
         "lqi_status": [v.lqi.status for v in checks],
         "agreement": [v.agreement for v in checks],
+        "case_results": [{"overrides": m.overrides, "status": v.status,
+                          "residual_tip": v.replay.metrics["residual_tip"],
+                          "lqi_residual_tip": v.lqi.metrics["residual_tip"],
+                          "end_error": v.replay.metrics["end_error"],
+                          "grid_error": v.replay.metrics["grid_error"]}
+                         for m, v in zip(models, checks)],
     })
     summary["improvement"] = {k: summary["lqi_residual_tip"][k] / summary["residual_tip"][k]
                               if summary["residual_tip"][k] > 0 else float("inf") for k in TIP}

@@ -610,15 +610,21 @@ class PTPProblem:
         Closed-loop design: each model's input is this controller's law (one per model, or one
         for all), sampled at the input intervals (zero-order hold, its states by forward
         Euler, as :func:`flexarm.simulate` runs a sampled controller), following the first
-        model's trajectory with the feedforward as its reference input. Every model then ends
-        at rest at its own static equilibrium at the target, and the controller holds it
-        there (its law gives that model's holding input at T). Without feedback one
-        open-loop input serves all models: the first ends at rest, the others pay
-        ``objective.terminal`` times the energy they have left at T.
+        model's trajectory with the feedforward as its reference input. The first model ends
+        at rest at its static equilibrium at the target with its controller holding it there
+        (the law gives its holding input at T); the others, which the loop settles after T,
+        pay ``objective.terminal`` times what is left to settle: their energy left plus the
+        squared difference between the law's output at T and their holding input (in units
+        of the input bounds). Without feedback one open-loop input serves all models: the
+        first ends at rest, the others pay ``objective.terminal`` times their energy left.
+    end_rest : {"nominal", "all"}
+        ``"all"``: in a closed-loop design every model must end at rest, held (hard
+        constraints; IPOPT crawls on them: the integrator of each loop must be at its
+        steady state at T, which only the plants' differences can steer).
     """
 
     def __init__(self, models, start, target, horizon=1.5, objective=None, limits=None,
-                 constraints=None, robust="mean", feedback=None):
+                 constraints=None, robust="mean", feedback=None, end_rest="nominal"):
         from .model import Model
 
         models = list(models) if isinstance(models, (list, tuple)) else [models]
@@ -639,6 +645,9 @@ class PTPProblem:
         if robust not in ("mean", "worst"):
             raise OptimizationError(f"robust must be 'mean' or 'worst', not {robust!r}.")
         self.robust = robust
+        if end_rest not in ("nominal", "all"):
+            raise OptimizationError(f"end_rest must be 'nominal' or 'all', not {end_rest!r}.")
+        self.end_rest = end_rest
         if horizon is None or (isinstance(horizon, str) and horizon == "free"):
             self.T = None
         elif isinstance(horizon, str) or isinstance(horizon, bool) or \
@@ -731,6 +740,13 @@ class PTPProblem:
             raise OptimizationError(
                 f"too few intervals: the end fixes {needed} values, which {N} intervals of {nj} "
                 f"inputs cannot meet; use N >= {int(np.ceil(needed / nj))}.")
+        if self.closed_loop and not free_T:
+            rho = self.sampled_spectral_radius(self.T / N)
+            if rho >= 1.0:
+                raise OptimizationError(
+                    f"the feedback sampled at the input intervals (T / N = "
+                    f"{1e3 * self.T / N:.3g} ms) is unstable on the linearisation at the target "
+                    f"(spectral radius {rho:.3g}); use more intervals.")
         tau_max = np.asarray(limits.tau, float)
         bound = tau_max[:, None] @ np.ones((1, N))
         opti = ca.Opti()
@@ -765,8 +781,13 @@ class PTPProblem:
             opti.subject_to(X[:, 0] == x0)
             vib = grid.integrate(lambda Z, Uz, m=m: _vibration_rate(m, Z, objective))
             if self.closed_loop:
-                self._close_loop(opti, i, m, X, Ui, U, hold, cases, h, N, x0, qT, tauT, Tv)
-                opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(n)]))
+                held = self._close_loop(opti, i, m, X, Ui, U, hold, cases, h, N, x0, tauT, Tv)
+                if i == 0 or self.end_rest == "all":  # at rest, its controller holding it
+                    opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(n)]))
+                    opti.subject_to(held == 0)
+                else:  # the loop settles it after T: it pays for what is left to settle
+                    vib = vib + objective.terminal * (_energy_left(m, X[:, -1], qT)
+                                                      + ca.sumsqr(held))
             elif i == 0 or not rest_end:
                 if not rest_end:  # a moving end: its joints and their rates
                     opti.subject_to(X[:nj, -1] == qsT)
@@ -818,10 +839,11 @@ class PTPProblem:
         return self._run(opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress,
                          verbose, free_T)
 
-    def _close_loop(self, opti, i, m, X, Ui, U, hold, cases, h, N, x0, qT, tauT, Tv):
+    def _close_loop(self, opti, i, m, X, Ui, U, hold, cases, h, N, x0, tauT, Tv):
         """Model i's input is the sampled law following the first model's node states, with
-        the feedforward U as the reference's input; its states by forward Euler; at T the law
-        gives the model's holding input (so that it stays at rest)."""
+        the feedforward U as the reference's input; its states by forward Euler. Returns the
+        law's output at T less the model's holding input, in units of the input bounds (zero:
+        the controller holds the model where it is)."""
         n, nj = m.nq, m.ntau
         law, ctrl = self._laws[i], self.feedback[i]
         nc = ctrl.n_states
@@ -838,13 +860,38 @@ class PTPProblem:
             ca.DM(np.linspace(0, Tv, N + 1)).T
         u, xcd = law.map(N)(t[:, :N], X[:, :N], Xc[:, :N], Xr[:nj, :N], Xr[n:n + nj, :N], U,
                             Xr[:, :N])
-        opti.subject_to(Ui == u)
+        # rows in units of the input bounds (the law's gains reach 1e4 N m/rad)
+        scale = ca.DM(1.0 / np.asarray(self.limits.tau, float))
+        opti.subject_to(ca.diag(scale) @ (Ui - u) == 0)
         if nc:
-            opti.subject_to(Xc[:, 1:] == Xc[:, :N] + h * xcd)
-        q_end = cases[0][3] if i else qT
+            opti.subject_to((Xc[:, 1:] - Xc[:, :N] - h * xcd) / 1e-2 == 0)
+        q_end = cases[0][3] if i else _rest_state(m, self.target[0])[0]
         u_end, _ = law(t[:, N], X[:, N], Xc[:, N], q_end[:nj], np.zeros(nj), hold,
                        np.concatenate([q_end, np.zeros(n)]))
-        opti.subject_to(u_end == tauT)
+        return scale * (u_end - tauT)
+
+    def sampled_spectral_radius(self, h):
+        """The largest spectral radius, over the models, of each closed loop sampled every h
+        seconds (the law's Jacobians at the target's static equilibrium, the model's exact
+        zero-order-hold discretisation there): 1 or more and the loop the NLP would be
+        asked to follow diverges."""
+        from .linearize import discretize, linearize
+
+        worst = 0.0
+        for m, law, ctrl in zip(self.models, self._laws, self.feedback):
+            n, nj, nc = m.nq, m.ntau, ctrl.n_states
+            q, u = _rest_state(m, self.target[0])
+            sys = linearize(m, q, tau=u)
+            Ad, Bd = discretize(sys.A, sys.B, h)
+            x, xc = ca.MX.sym("x", 2 * n), ca.MX.sym("xc", nc)
+            x_eq = np.concatenate([q, np.zeros(n)])
+            out = law(self.T or 0.0, x, xc, q[:nj], np.zeros(nj), u, x_eq)
+            jac = ca.Function("law_jacobians", [x, xc], [ca.jacobian(out[0], x), ca.jacobian(out[0], xc),
+                                               ca.jacobian(out[1], x), ca.jacobian(out[1], xc)])
+            Lx, Lc, Gx, Gc = (np.array(v) for v in jac(x_eq, np.zeros(nc)))
+            F = np.block([[Ad + Bd @ Lx, Bd @ Lc], [h * Gx, np.eye(nc) + h * Gc]])
+            worst = max(worst, float(np.max(np.abs(np.linalg.eigvals(F)))))
+        return worst
 
     def _run(self, opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress, verbose,
              free_T):

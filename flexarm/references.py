@@ -240,7 +240,7 @@ class _TrajectoryReference(Reference):
         tau = row[4 * n:4 * n + nj]
         q = q0 + v0 * s + c2 * s**2 + c3 * s**3
         qd = v0 + 2 * c2 * s + 3 * c3 * s**2
-        after = t >= self.T
+        after = t >= self.T - 1e-9 * self.h  # T itself, however t was rounded
         q = ca.if_else(after, ca.DM(self.q_end), q)
         qd = ca.if_else(after, ca.DM.zeros(n), qd)
         tau = ca.if_else(after, ca.DM(self.tau_hold), tau)

@@ -79,8 +79,9 @@ def _measure(model, res, traj, q_nlp, target):
 
 
 def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
-           own_equilibria=False):
-    """Replay an optimised input open loop with CVODES, then hold the final input.
+           own_equilibria=False, feedback=None):
+    """Replay an optimised input open loop with CVODES, then hold the final input (or, for a
+    closed-loop design, the same loop as the NLP's).
 
     Parameters
     ----------
@@ -96,6 +97,10 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
     own_equilibria : bool
         Start from ``model``'s own static equilibrium and measure the residual about its own
         equilibrium at the target (for an input designed on another model).
+    feedback : Controller, optional
+        The controller a closed-loop design (``traj.closed_loop``) put inside its NLP: it
+        runs sampled at the input intervals, following the first model's trajectory with the
+        feedforward as its reference input, as in the NLP.
 
     Returns
     -------
@@ -107,9 +112,12 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
     """
     q_nlp, qd_nlp, target = _pick(model, traj, index, own_equilibria)
     h = traj.T / traj.tau.shape[0]
-    res = simulate(model, q_nlp[0], traj.T + hold, h / substeps, qd0=qd_nlp[0],
-                   feedforward=trajectory_reference(traj, index), rtol=rtol, atol=atol,
-                   max_steps=500000)
+    if feedback is None:
+        loop = {"feedforward": trajectory_reference(traj, index)}
+    else:
+        loop = {"controller": tracking(feedback.sampled(h), trajectory_reference(traj, 0))}
+    res = simulate(model, q_nlp[0], traj.T + hold, h / substeps, qd0=qd_nlp[0], rtol=rtol,
+                   atol=atol, max_steps=500000, **loop)
     return _measure(model, res, traj, q_nlp, target)
 
 
@@ -183,7 +191,8 @@ class Verification:
     agreement: dict = field(default_factory=dict)
 
 
-def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, index=0):
+def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, index=0,
+           feedback=None):
     """Replay, track and compare an optimised manoeuvre; return a :class:`Verification`.
 
     Parameters
@@ -196,9 +205,15 @@ def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, i
     start : array_like, optional
         The start of the LQI step (default: the trajectory's start, the sagged equilibrium).
     tolerance : Tolerance, optional
+    hold : float
+        Seconds after T judged for the residual.
+    index : int
+        Which of a robust design's models ``model`` is.
+    feedback : Controller, optional
+        For a closed-loop design: the controller inside its NLP (see :func:`replay`).
     """
     tolerance = tolerance or Tolerance()
-    rep = replay(model, traj, index=index, hold=hold)
+    rep = replay(model, traj, index=index, hold=hold, feedback=feedback)
     m = rep.metrics
     weight = {"u": 1.0, "v": 1.0, "phi": tolerance.twist_length}
     peak = max(max(m["peak_tip"][k] * weight[k] for k in weight), 1e-300)
