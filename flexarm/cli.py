@@ -299,6 +299,8 @@ def cmd_optimize(args):
     from .optimize import Limits
 
     overrides = _overrides(args)
+    if args.robust not in ("mean", "worst"):
+        raise FlexarmError(f"--robust takes 'mean' or 'worst', got {args.robust!r}.")
     offsets = [_finite_list(o, "--offset") for o in (args.offset or [])]
     cases = None
     if len(offsets) == 1:
@@ -537,7 +539,7 @@ def build_parser():
                    help="first solve the problem on the model with these overrides and start "
                         "from that solution, e.g. --warm-start payload.offset=[0,0,0] with "
                         "--offset (an offset payload rarely converges otherwise)")
-    p.add_argument("--robust", choices=("mean", "worst"), default="mean",
+    p.add_argument("--robust", default="mean", metavar="{mean,worst}",
                    help="robust vibration term over the offsets (default mean)")
     p.add_argument("--closed-loop", action="store_true",
                    help="put the controller file's LQI (designed on each payload) inside the "

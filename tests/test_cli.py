@@ -122,6 +122,9 @@ def test_cli_optimize_offset_from_the_centred_solution(tmp_path):
     (("--objective", "effort=-1"), "finite number >= 0"),
     (("--tau-max", "1", "2"), "--tau-max needs 3 positive numbers"),
     (("--N", "1"), "--N must be at least 2"),
+    (("--robust", "best"), "--robust takes 'mean' or 'worst'"),
+    (("--offset", "0", "0", "0", "--offset", "0", "-0.05", "0", "--closed-loop", "--N", "10"),
+     "unstable on the linearisation"),
     (("--set", "link3.length=-1"), "'link3.length' must be a positive number"),
 ])
 def test_cli_optimize_bad_input(args, needle, tmp_path):
