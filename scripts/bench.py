@@ -159,7 +159,7 @@ def bench_controllers(repeat):
                 key=f"{key}_law_median")
 
 
-def bench_optimize(repeat):
+def bench_optimize(repeat, robust=False):
     from flexarm.optimal_ptp import run_optimal_ptp
 
     say("optimize (paper PTP, full model, N = 100, T = 1.5 s; compilation excluded)")
@@ -189,6 +189,48 @@ def bench_optimize(repeat):
     row("  replay residual: LQI step / optimised, phi", s["improvement"]["phi"], "x", "target 10")
     row("  verdict (1 = ok: converged and confirmed by the replay)",
         float(s["status"] == "ok"), "", s["message"][:60])
+    if robust:
+        bench_optimize_robust()
+
+
+OFFSETS = ([0.0, 0.0, 0.0], [-0.0707, -0.0707, 0.0], [0.0707, 0.0707, 0.0],
+           [-0.0707, 0.0707, 0.0], [0.0707, -0.0707, 0.0])  # payload centres in frame {4}, m
+
+
+def bench_optimize_robust():
+    """The rows of issue 14: the offset payload from the default guess, closed-loop robust
+    designs over 2 and 5 payloads, and the minimum-time move with a bound on its residual
+    (each one run: minutes each)."""
+    from flexarm.optimal_ptp import run_optimal_ptp
+    from flexarm.optimize import Limits, Objective
+
+    say("optimize beyond one nominal payload (paper PTP, N = 100, T = 1.5 s; one run each)")
+    off = run_optimal_ptp(T=1.5, N=100, overrides={"payload.offset": list(OFFSETS[1])})
+    s = off.summary
+    row("offset payload from the default guess (IPOPT)", s["solve_s"], "s",
+        f"{s['nlp_iterations']} iterations, {s['status']}: {s['nlp_message'][:40]}",
+        key="optimize_offset_default_s")
+    for k in (2, 5):
+        r = run_optimal_ptp(T=1.5, N=100, cases=[{"payload.offset": list(o)} for o in OFFSETS[:k]],
+                            robust="mean", closed_loop=True)
+        s = r.summary
+        worst = max(c["residual_tip"]["v"] for c in s.get("case_results", [])) \
+            if s.get("case_results") else float("nan")
+        row(f"closed-loop robust design, {k} payloads (IPOPT)", s["solve_s"], "s",
+            f"{s['nlp_iterations']} iterations, {s['status']}; target {60 if k == 2 else 180} s",
+            key=f"optimize_robust{k}_s")
+        row(f"  worst replay residual v over the {k} payloads", worst, "m",
+            key=f"optimize_robust{k}_residual_v_m")
+    fast = run_optimal_ptp(T=None, N=100, objective=Objective(time=1.0),
+                           limits=Limits(residual_energy=1e-6))
+    s = fast.summary
+    row("minimum-time move, residual energy <= 1e-6 J (IPOPT)", s["solve_s"], "s",
+        f"T* = {s['T']:.4g} s, {s['nlp_iterations']} iterations, {s['status']}",
+        key="optimize_min_time_s")
+    row("  its horizon T*", s["T"], "s", key="optimize_min_time_T_s")
+    if "residual_tip" in s:
+        row("  its replay residual v", s["residual_tip"]["v"], "m",
+            key="optimize_min_time_residual_v_m")
 
 
 def main(argv=None):
@@ -197,6 +239,10 @@ def main(argv=None):
     parser.add_argument("--only", default="model,ptp,sweep,optimize")
     parser.add_argument("--repeat-optimize", type=int, default=1,
                         help="runs of the optimisation row (default 1: it takes about a minute)")
+    parser.add_argument("--robust", action="store_true",
+                        help="also the optimisation rows beyond one payload (offset from the "
+                             "default guess, closed-loop robust 2 and 5 payloads, minimum "
+                             "time): about 10 min")
     parser.add_argument("--compile-jacobian", action="store_true",
                         help="also compile the exact AD Jacobian (several minutes)")
     parser.add_argument("--json", action="store_true",
@@ -212,7 +258,7 @@ def main(argv=None):
     if "ptp" in only:
         bench_ptp(args.repeat)
     if "optimize" in only:
-        bench_optimize(args.repeat_optimize)
+        bench_optimize(args.repeat_optimize, args.robust)
     if "sweep" in only:
         try:
             from bench_sweep import bench_sweep  # noqa: PLC0415

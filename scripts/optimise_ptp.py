@@ -11,9 +11,11 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
 2. the same input tracked by the LQI on the arm with the paper's offset payload
    (-0.0707, -0.0707, 0) m, which the design did not know;
 3. ``offset/``: optimised for the offset payload, started from the centred solution;
-4. with ``--robust``, ``robust/``: one input optimised for both payloads at once (the
-   worse of their residual vibrations). IPOPT often fails to converge on that problem at
-   N = 100 (it can take minutes and is reported as not converged), hence opt-in.
+4. with ``--robust``, ``robust/``: one feedforward optimised for both payloads at once in
+   closed loop: each payload transcribed under its own LQI inside the NLP (sampled at the
+   input intervals, following the centred path), the mean of their residual vibrations
+   minimised, each replayed in the same loop by CVODES; the report compares its residual on
+   the offset payload with the centred design's tracked by the LQI there.
 
 ``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
 both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.
@@ -44,7 +46,7 @@ def main(argv=None):
     parser.add_argument("--N", type=int, default=100, help="input intervals (default 100)")
     parser.add_argument("--out", default="results/optimise")
     parser.add_argument("--robust", action="store_true",
-                        help="also optimise one input for both payloads (slow, may not converge)")
+                        help="also optimise one feedforward for both payloads in closed loop")
     args = parser.parse_args(argv)
     try:
         if not args.T > 0 or args.N < 2:
@@ -65,8 +67,10 @@ def main(argv=None):
         write_results(offset, out / "offset")
         robust = None
         if args.robust:
-            print("optimising one input for both payloads (robust, worst) ...", flush=True)
-            robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="worst",
+            print("optimising one feedforward for both payloads (closed loop, mean) ...",
+                  flush=True)
+            robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="mean",
+                                     closed_loop=True,
                                      cases=[{"payload.offset": [0.0, 0.0, 0.0]},
                                             {"payload.offset": OFFSET}])
             write_results(robust, out / "robust")
@@ -90,10 +94,9 @@ def main(argv=None):
                       abs(vo.tracking.tau).max(axis=0)))
     if robust is not None:
         for name, ver in zip(("centred", "offset"), robust.verifications):
-            lines.append(_row("robust (both payloads)", name, "open loop (CVODES replay)",
-                              ver.replay.metrics["residual_tip"], robust.summary["peak_tau"]))
-            lines.append(_row("robust (both payloads)", name, "LQI tracking",
-                              ver.tracking.metrics["residual_tip"], abs(ver.tracking.tau).max(axis=0)))
+            lines.append(_row("robust (both payloads)", name,
+                              "LQI inside the NLP (CVODES replay)",
+                              ver.replay.metrics["residual_tip"], abs(ver.replay.tau).max(axis=0)))
     lines.append(_row("LQI step", "centred", "closed loop", v.lqi.metrics["residual_tip"],
                       v.lqi.metrics["peak_tau"]))
     lines.append(_row("LQI step", "offset", "closed loop", step_off.metrics["residual_tip"],
@@ -110,6 +113,12 @@ def main(argv=None):
               f"1e-10), not claimed by the NLP. Offset payload: {OFFSET} m in frame {{4}}.\n\n"
               f"{verdicts}\n\n" + "\n".join(lines) + "\n\nVersions: "
               + ", ".join(f"{k} {x}" for k, x in versions().items()) + "\n")
+    if robust is not None and robust.verifications:
+        ours = robust.verifications[1].replay.metrics["residual_tip"]
+        theirs = cross.metrics["residual_tip"]
+        report += ("\nOn the offset payload, the centred design tracked by the LQI over the "
+                   "closed-loop robust design: residual u " f"{theirs['u'] / ours['u']:.3g}x, v "
+                   f"{theirs['v'] / ours['v']:.3g}x, phi {theirs['phi'] / ours['phi']:.3g}x.\n")
     write_text_atomic(Path(out) / "report.md", report)
     print(report)
     ok = all(d.summary["status"] == "ok" for d in designs)
