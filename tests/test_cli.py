@@ -114,6 +114,23 @@ def test_cli_optimize_offset_from_the_centred_solution(tmp_path):
     assert summary["overrides"]["payload.offset"] == [0.0, -0.05, 0.0]
 
 
+@pytest.mark.slow
+def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path):
+    """Two payloads, the LQI inside the NLP (T / N = 16.7 ms, a stable sampling): today's
+    keys plus one ``cases`` entry per payload with its own replay's residual; the summary
+    records the closed loop."""
+    out = run("optimize", *SMALL, "--T", "1.0", "--N", "60", "--offset", "0", "0", "0",
+              "--offset", "0", "-0.05", "0", "--closed-loop", "--out", str(tmp_path), "--json")
+    assert "Traceback" not in out.stderr
+    data = json.loads(out.stdout)
+    for key in ("status", "T", "solve_s", "nlp_iterations", "residual_tip", "lqi_residual_tip"):
+        assert key in data, key
+    assert data["closed_loop"] and len(data["cases"]) == 2
+    assert [c["overrides"]["payload.offset"] for c in data["cases"]] == [[0, 0, 0], [0, -0.05, 0]]
+    assert all(set(c["residual_tip"]) == {"u", "v", "phi"} for c in data["cases"])
+    assert json.loads((tmp_path / "summary.json").read_text())["closed_loop"] is True
+
+
 @pytest.mark.parametrize("args,needle", [
     (("--T", "-1"), "--T must be a positive"),
     (("--T", "soon"), "--T takes seconds or 'free'"),
