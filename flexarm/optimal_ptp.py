@@ -19,7 +19,8 @@ from .optimize import Limits, Objective, Trajectory, optimize_ptp
 from .ptp import build_ptp, design_controller
 from .verify import Tolerance, verify
 
-__all__ = ["run_optimal_ptp", "write_results", "comparison_table", "OptimalPTP"]
+__all__ = ["run_optimal_ptp", "write_results", "comparison_table", "OptimalPTP",
+           "centred_overrides"]
 
 TIP = ("u", "v", "phi")
 
@@ -41,6 +42,15 @@ def _worst(dicts):
     return {k: max(d[k] for d in dicts) for k in TIP}
 
 
+def centred_overrides(model):
+    """The overrides that put every body of ``model`` with an offset mass centre back on its
+    attachment point (``{"<body>.offset": [0, 0, 0]}``; empty when none is offset): the start
+    of a continuation in the offset."""
+    bodies = model.chain.spec.get("bodies", {})
+    return {f"{name}.offset": [0.0, 0.0, 0.0] for name, body in bodies.items()
+            if np.any(np.asarray(body.get("offset", [0.0, 0.0, 0.0]), dtype=float) != 0)}
+
+
 def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, T=1.5, N=100,
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
@@ -55,7 +65,10 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     ``warm_start`` is an earlier :class:`~flexarm.Trajectory` of the same manoeuvre to start
     from, or a dict of model overrides: the same problem is first solved on the model with
     them and its solution is the start (``{"payload.offset": [0, 0, 0]}``: an offset payload
-    rarely converges from the default guess, from the centred solution it does).
+    rarely converges from the default guess, from the centred solution it does). By default
+    (``warm_start=None``) a single design on a model with offset bodies is solved so, by
+    continuation in the offset: first with every offset zero (:func:`centred_overrides`), then
+    from that solution; ``warm_start=False`` starts from the default guess instead.
 
     With ``closed_loop`` the LQI designed on each model is inside the NLP (a closed-loop
     design, :class:`~flexarm.PTPProblem`'s ``feedback``): every case is transcribed under its
@@ -82,6 +95,10 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     kw = dict(T=T, N=N, objective=objective, limits=limits, transcription=transcription,
               progress=progress)
     warm = None
+    if warm_start is None and not cases and centred_overrides(arm):
+        warm_start = centred_overrides(arm)  # continuation in the offset
+    if warm_start is False:
+        warm_start = None
     if isinstance(warm_start, Trajectory):
         warm = warm_start
     elif isinstance(warm_start, dict):
