@@ -267,7 +267,7 @@ def _weights(items):
 
     from .optimize import Objective
 
-    names = [f.name for f in fields(Objective)]
+    names = [f.name for f in fields(Objective) if f.name != "terms"]  # weights only
     out = {}
     for item in items or []:
         key, sep, value = item.partition("=")
