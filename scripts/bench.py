@@ -198,7 +198,7 @@ OFFSETS = ([0.0, 0.0, 0.0], [-0.0707, -0.0707, 0.0], [0.0707, 0.0707, 0.0],
 
 
 def bench_optimize_robust():
-    """The rows of issue 14: the offset payload from the default guess, closed-loop robust
+    """The rows of issue 14: the offset payload (continuation in the offset), closed-loop robust
     designs over 2 and 5 payloads, and the minimum-time move with a bound on its residual
     (each one run: minutes each)."""
     from flexarm.optimal_ptp import run_optimal_ptp
@@ -207,7 +207,8 @@ def bench_optimize_robust():
     say("optimize beyond one nominal payload (paper PTP, N = 100, T = 1.5 s; one run each)")
     off = run_optimal_ptp(T=1.5, N=100, overrides={"payload.offset": list(OFFSETS[1])})
     s = off.summary
-    row("offset payload from the default guess (IPOPT)", s["solve_s"], "s",
+    # run_optimal_ptp's default for an offset payload: continuation from the centred design
+    row("offset payload, continuation in the offset (IPOPT)", s["solve_s"], "s",
         f"{s['nlp_iterations']} iterations, {s['status']}: {s['nlp_message'][:40]}",
         key="optimize_offset_default_s")
     for k in (2, 5):
@@ -240,8 +241,8 @@ def main(argv=None):
     parser.add_argument("--repeat-optimize", type=int, default=1,
                         help="runs of the optimisation row (default 1: it takes about a minute)")
     parser.add_argument("--robust", action="store_true",
-                        help="also the optimisation rows beyond one payload (offset from the "
-                             "default guess, closed-loop robust 2 and 5 payloads, minimum "
+                        help="also the optimisation rows beyond one payload (offset payload by "
+                             "continuation, closed-loop robust 2 and 5 payloads, minimum "
                              "time): about 10 min")
     parser.add_argument("--compile-jacobian", action="store_true",
                         help="also compile the exact AD Jacobian (several minutes)")
