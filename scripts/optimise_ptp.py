@@ -15,7 +15,10 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
    closed loop: each payload transcribed under its own LQI inside the NLP (sampled at the
    input intervals, following the centred path), the mean of their residual vibrations
    minimised, each replayed in the same loop by CVODES; the report compares its residual on
-   the offset payload with the centred design's tracked by the LQI there.
+   the offset payload with the centred design's tracked by the LQI there. (Measured at
+   N = 100: the robust design converges in 10 iterations, but its offset case rings 17x more
+   (v) than the centred design tracked by the continuous LQI: the LQI sampled at T / N =
+   15 ms inside the NLP is a weaker loop than the continuous one the tracking row uses.)
 
 ``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
 both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.
