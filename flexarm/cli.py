@@ -270,7 +270,7 @@ def _weights(items):
 
     from .optimize import Objective
 
-    names = [f.name for f in fields(Objective)]
+    names = [f.name for f in fields(Objective) if f.name != "terms"]  # weights only
     out = {}
     for item in items or []:
         key, sep, value = item.partition("=")
@@ -302,6 +302,8 @@ def cmd_optimize(args):
     from .optimize import Limits
 
     overrides = _overrides(args)
+    if args.robust not in ("mean", "worst"):
+        raise FlexarmError(f"--robust takes 'mean' or 'worst', got {args.robust!r}.")
     offsets = [_finite_list(o, "--offset") for o in (args.offset or [])]
     cases = None
     if len(offsets) == 1:
@@ -350,6 +352,7 @@ def cmd_optimize(args):
         result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                                  objective=objective, limits=limits, cases=cases,
                                  robust=args.robust, hold=args.hold,
+                                 closed_loop=args.closed_loop,
                                  warm_start=_warm_start(args.warm_start),
                                  progress=not args.json, out=out)
         files = write_results(result, out)
@@ -358,7 +361,9 @@ def cmd_optimize(args):
             "lqi_residual_tip", "tracking_residual_tip", "improvement", "peak_tip",
             "lqi_peak_tip", "peak_tau", "lqi_peak_tau")
     if args.json:
-        _print_json({k: s.get(k) for k in keys} | {"out": str(out), "files": files})
+        _print_json({k: s.get(k) for k in keys} | {"cases": s.get("case_results", []),
+                                                   "closed_loop": args.closed_loop,
+                                                   "out": str(out), "files": files})
     else:
         print(f"{s['model']}: {s['status']} ({s['message']}); IPOPT {s['nlp_iterations']} "
               f"iterations in {s['solve_s']:.1f} s; results in {out}")
@@ -545,8 +550,11 @@ def build_parser():
                    help="first solve the problem on the model with these overrides and start "
                         "from that solution, e.g. --warm-start payload.offset=[0,0,0] with "
                         "--offset (an offset payload rarely converges otherwise)")
-    p.add_argument("--robust", choices=("mean", "worst"), default="mean",
+    p.add_argument("--robust", default="mean", metavar="{mean,worst}",
                    help="robust vibration term over the offsets (default mean)")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="put the controller file's LQI (designed on each payload) inside the "
+                        "NLP: each offset transcribed in closed loop, replayed so")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
                    help="input bounds, one per joint, N m or N (default: the model file's "
                         "joints.tau_max, else 3x the static load plus the input for the "

@@ -14,8 +14,8 @@ class Dynamics:
 
     The attributes ``mass_matrix``, ``bias``, ``explicit``, ``ode``, ``implicit``, ``energy``,
     ``stiffness`` and ``potential_gradient`` are CasADi Functions without the input p (built
-    on first use); ``parametric`` holds them with p as the last input, its names in
-    ``parameter_names``. ``equations`` is the structure's :class:`~flexarm.equations.Equations`.
+    on first use); ``equations`` is the structure's :class:`~flexarm.equations.Equations`,
+    which holds them with p symbolic (``equations.parametric``) and everything compiled.
 
     Parameters
     ----------
@@ -42,16 +42,4 @@ class Dynamics:
                 bound[name] = ca.Function(name, ins, [ca.substitute(o, p, values) for o in outs],
                                           names_in, names_out)
             return bound[name]
-        if name in ("parametric", "symbols", "flexible_index", "parameter_names", "nq", "ntau"):
-            return getattr(equations, name)
         raise AttributeError(name)
-
-    def compiled(self, kind="ode"):
-        """The compiled parametric ODE (``kind="ode"``) or implicit residual (``"implicit"``),
-        its derivatives by forward differences of the compiled code, and the stats of its
-        compilation: ``(Function, dict)`` (:meth:`flexarm.equations.Equations.ode` and
-        ``implicit``)."""
-        if kind not in ("ode", "implicit"):
-            raise ValueError(f"kind must be 'ode' or 'implicit', not {kind!r}.")
-        fun = getattr(self.equations, kind)(compiled=True)
-        return fun, self.equations.compile_stats(kind)

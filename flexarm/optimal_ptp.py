@@ -19,7 +19,8 @@ from .optimize import Limits, Objective, Trajectory, optimize_ptp
 from .ptp import build_ptp, design_controller
 from .verify import Tolerance, verify
 
-__all__ = ["run_optimal_ptp", "write_results", "comparison_table", "OptimalPTP"]
+__all__ = ["run_optimal_ptp", "write_results", "comparison_table", "OptimalPTP",
+           "centred_overrides"]
 
 TIP = ("u", "v", "phi")
 
@@ -41,10 +42,19 @@ def _worst(dicts):
     return {k: max(d[k] for d in dicts) for k in TIP}
 
 
+def centred_overrides(model):
+    """The overrides that put every body of ``model`` with an offset mass centre back on its
+    attachment point (``{"<body>.offset": [0, 0, 0]}``; empty when none is offset): the start
+    of a continuation in the offset."""
+    bodies = model.chain.spec.get("bodies", {})
+    return {f"{name}.offset": [0.0, 0.0, 0.0] for name, body in bodies.items()
+            if np.any(np.asarray(body.get("offset", [0.0, 0.0, 0.0]), dtype=float) != 0)}
+
+
 def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, T=1.5, N=100,
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
-                    progress=False, out=None, run_id=None):
+                    progress=False, out=None, run_id=None, closed_loop=False):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
@@ -55,7 +65,15 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     ``warm_start`` is an earlier :class:`~flexarm.Trajectory` of the same manoeuvre to start
     from, or a dict of model overrides: the same problem is first solved on the model with
     them and its solution is the start (``{"payload.offset": [0, 0, 0]}``: an offset payload
-    rarely converges from the default guess, from the centred solution it does).
+    rarely converges from the default guess, from the centred solution it does). By default
+    (``warm_start=None``) a single design on a model with offset bodies is solved so, by
+    continuation in the offset: first with every offset zero (:func:`centred_overrides`), then
+    from that solution; ``warm_start=False`` starts from the default guess instead.
+
+    With ``closed_loop`` the LQI designed on each model is inside the NLP (a closed-loop
+    design, :class:`~flexarm.PTPProblem`'s ``feedback``): every case is transcribed under its
+    own LQI, sampled at the input intervals and following the nominal case's path with the
+    optimised input as feedforward, and every replay closes the same loop.
 
     With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
     ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
@@ -77,6 +95,10 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     kw = dict(T=T, N=N, objective=objective, limits=limits, transcription=transcription,
               progress=progress)
     warm = None
+    if warm_start is None and not cases and centred_overrides(arm):
+        warm_start = centred_overrides(arm)  # continuation in the offset
+    if warm_start is False:
+        warm_start = None
     if isinstance(warm_start, Trajectory):
         warm = warm_start
     elif isinstance(warm_start, dict):
@@ -88,8 +110,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     elif warm_start is not None:
         raise FlexarmError("warm_start must be None, a dict of model overrides or a Trajectory, "
                            f"not {type(warm_start).__name__}.")
+    feedback = ctrls if closed_loop else None
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
-                        robust=robust, warm_start=warm, **kw)
+                        robust=robust, warm_start=warm, feedback=feedback, **kw)
     base = {
         "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,
@@ -98,7 +121,10 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "start": list(spec["start"]), "target": list(spec["target"]),
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
-        "objective": asdict(objective), "limits": asdict(limits),
+        "closed_loop": bool(closed_loop),
+        "objective": dict({k: v for k, v in asdict(objective).items() if k != "terms"},
+                          terms=[t.name for t in objective.terms]),
+        "limits": asdict(limits),
         "tolerance": asdict(tolerance or Tolerance()), "hold_s": hold,
         "warm_start": warm_start if not isinstance(warm_start, Trajectory) else "trajectory",
         "transcription": repr(transcription), "parameters": [m.parameters for m in models],
@@ -117,7 +143,8 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     failure = None
     with recording() as sigint:  # Ctrl-C swallowed by CVODES in the replay is an interrupt
         try:
-            checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i)
+            checks = [verify(m, traj, c, tolerance=tolerance, hold=hold, index=i,
+                             feedback=c if closed_loop else None)
                       for i, (m, c) in enumerate(zip(models, ctrls))]
         except KeyboardInterrupt:
             raise
@@ -151,6 +178,12 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "lqi_peak_tau": np.max([r["peak_tau"] for r in lqis], axis=0).tolist(),
         "lqi_status": [v.lqi.status for v in checks],
         "agreement": [v.agreement for v in checks],
+        "case_results": [{"overrides": m.overrides, "status": v.status,
+                          "residual_tip": v.replay.metrics["residual_tip"],
+                          "lqi_residual_tip": v.lqi.metrics["residual_tip"],
+                          "end_error": v.replay.metrics["end_error"],
+                          "grid_error": v.replay.metrics["grid_error"]}
+                         for m, v in zip(models, checks)],
     })
     summary["improvement"] = {k: summary["lqi_residual_tip"][k] / summary["residual_tip"][k]
                               if summary["residual_tip"][k] > 0 else float("inf") for k in TIP}

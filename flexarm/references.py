@@ -240,7 +240,7 @@ class _TrajectoryReference(Reference):
         tau = row[4 * n:4 * n + nj]
         q = q0 + v0 * s + c2 * s**2 + c3 * s**3
         qd = v0 + 2 * c2 * s + 3 * c3 * s**2
-        after = t >= self.T
+        after = t >= self.T - 1e-9 * self.h  # T itself, however t was rounded
         q = ca.if_else(after, ca.DM(self.q_end), q)
         qd = ca.if_else(after, ca.DM.zeros(n), qd)
         tau = ca.if_else(after, ca.DM(self.tau_hold), tau)
@@ -338,7 +338,7 @@ def modal_frequencies(model, joints):
     fi = model.flexible_index
     if not fi:
         return np.array([]), np.array([])
-    s = model.dynamics.symbols
+    s = model.equations.symbols
     C = ca.Function("C", [s["q"], s["qd"], s["tau"], s["p"]], [-ca.jacobian(s["rhs"], s["qd"])])
     Cf = np.array(C(q, np.zeros(model.nq), np.zeros(nj), model.dynamics.parameter_values))
     Cf = Cf[np.ix_(fi, fi)]

@@ -106,8 +106,9 @@ def test_pointwise_derivatives_equal_casadis_own(monkeypatch):
     model = load_model("spherical_rrp", {**ONE_MODE, "payload.offset": [-0.07, -0.07, 0.0]})
     seen = {}
     original = fo._pointwise_derivatives
-    monkeypatch.setattr(model.dynamics, "compiled",
-                        lambda kind: (model.dynamics.parametric[kind], {}))
+    monkeypatch.setattr(model.equations, "implicit",
+                        lambda compiled=True, jacobian="differences":
+                        model.equations.parametric["implicit"])
 
     def spy(opti, heavy):
         seen["opti"], seen["funs"] = opti, original(opti, heavy)
@@ -229,7 +230,7 @@ def test_bad_problem_arguments_are_named():
         with pytest.raises(OptimizationError, match=match):
             optimize_ptp(model, START, TARGET, **{"N": 4, **kw})
     with pytest.raises(OptimizationError, match="scheme"):
-        Collocation(3, "gauss")
+        Collocation(degree=3, scheme="gauss")
     with pytest.raises(OptimizationError, match="too few intervals.*N >= 4"):
         optimize_ptp(load_model("spherical_rrp", ONE_MODE), START, TARGET, N=3)
 

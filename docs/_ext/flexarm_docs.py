@@ -47,8 +47,9 @@ API_GROUPS = [
     ("Studies",
      "Point-to-point manoeuvres, controller comparisons, batches of cases and trajectory "
      "optimisation.",
-     ["run_ptp", "compare", "sweep", "grid_cases", "cases_from_csv", "optimize_ptp",
-      "Objective", "Limits", "PathConstraint"]),
+     ["run_ptp", "compare", "sweep", "grid_cases", "cases_from_csv", "PTPProblem",
+      "Collocation", "MultipleShooting", "optimize_ptp", "Objective", "Term", "Limits",
+      "PathConstraint"]),
     ("Results",
      "What an optimisation returns (simulations return :class:`flexarm.SimulationResult`).",
      ["Trajectory"]),
