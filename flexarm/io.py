@@ -54,7 +54,7 @@ def check_writable_dir(path):
             break
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
-        raise OutputError(f"the output folder {path} cannot be created: {probe} is a file.")
+        raise OutputError(f"cannot create the output folder {path}: {probe} is a file.")
     if not os.access(probe, os.W_OK | os.X_OK):
         what = "output folder" if probe == path else "parent folder"
         raise OutputError(f"the {what} {probe} is not writable.")

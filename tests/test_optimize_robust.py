@@ -109,17 +109,20 @@ def test_the_closed_loop_design_beats_the_open_loop_one_on_the_offset_payload(cl
 def test_a_closed_loop_design_over_identical_cases_is_the_nominal_one():
     """Two identical arms, each under the LQI inside the NLP, sharing the feedforward: the
     nominal arm follows its own path exactly, so its feedback is zero, the second arm is
-    the first, and the feedforward must be the open-loop single-arm optimum (equal to 1e-4
-    of its size: both converge to 1e-6)."""
+    the first, and the feedforward must be the open-loop single-arm optimum. Two identical
+    cases make the equality constraints linearly dependent, so IPOPT at its default tolerance
+    (1e-6, scaled) stops up to 3e-4 of the input's size away (measured); at 1e-10 both agree
+    to 1e-6 of it (measured 8e-7), hence the tolerance 1e-5 of its size."""
     model = load_model("spherical_rrp", ONE_MODE)
-    kw = dict(T=T_CL, N=N_CL, objective=Objective(effort=1.0, vibration=10.0))
+    kw = dict(T=T_CL, N=N_CL, objective=Objective(effort=1.0, vibration=10.0),
+              ipopt_options={"ipopt.tol": 1e-10, "ipopt.acceptable_iter": 0})
     single = optimize_ptp(model, START, TARGET, **kw)
     both = optimize_ptp(model, START, TARGET, models=[model, model],
                         feedback=paper_lqi(model), **kw)
     assert single.status == both.status == "ok", both.message
     scale = np.abs(single.tau).max()
-    np.testing.assert_allclose(both.tau, single.tau, atol=1e-4 * scale)
-    np.testing.assert_allclose(both.applied[0], single.tau, atol=1e-4 * scale)
+    np.testing.assert_allclose(both.tau, single.tau, atol=1e-5 * scale)
+    np.testing.assert_allclose(both.applied[0], single.tau, atol=1e-5 * scale)
 
 
 def test_a_user_term_equal_to_the_built_in_effort_gives_its_optimum():

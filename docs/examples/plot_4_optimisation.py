@@ -1,6 +1,6 @@
 """
-Trajectory optimisation: a nominal manoeuvre and a path constraint
-==================================================================
+Trajectory optimisation: nominal, with a path constraint, robust over payloads
+==============================================================================
 
 :func:`flexarm.optimize_ptp` optimises a rest-to-rest manoeuvre on the *full flexible*
 model (CasADi Opti and IPOPT; Radau collocation by default, or multiple shooting), from the
@@ -104,6 +104,27 @@ ax.set_ylabel("root strain v [1e-6]")
 ax.legend()
 
 # %%
-# Robust designs (one input for several payloads, ``robust="worst"`` or ``"mean"`` over
-# ``cases``) are described in the README; the command line is ``flexarm optimize``
-# (:ref:`cli`).
+# A robust design with the feedback inside the NLP
+# ------------------------------------------------
+# One feedforward for two payloads, the centred one and the paper's offset one. A
+# :class:`flexarm.PTPProblem` declares the problem once; ``feedback=`` puts each case's own
+# LQI inside the NLP (sampled at the input intervals T / N, as ``simulate`` samples a
+# controller), so each case is transcribed in closed loop; :class:`flexarm.Collocation` is
+# the method (:class:`flexarm.MultipleShooting` is the other). The problem refuses a
+# sampling that is unstable on the linearisation, which is why this design uses N = 100
+# (15-ms samples) where the nominal one above used 60. The replay closes the same loop.
+offset = arm.with_overrides({"payload.offset": [-0.0707, -0.0707, 0.0]})
+lqi_offset = flexarm.lqi(offset, task["target"], task["Q"], task["R"], rigid=True)
+problem = flexarm.PTPProblem([arm, offset], task["start"], task["target"], T,
+                             feedback=[lqi, lqi_offset])
+robust = problem.solve(flexarm.Collocation(100))
+print(f"IPOPT: {robust.status} ({robust.message}), {robust.iterations} iterations, "
+      f"{robust.solve_s:.1f} s")
+for i, (model, ctrl) in enumerate(zip([arm, offset], [lqi, lqi_offset])):
+    replay = verify(model, robust, ctrl, index=i, feedback=ctrl).replay
+    print(f"case {i} ({'centred' if i == 0 else 'offset'}) residual tip vibration:",
+          {k: f"{v:.3g}" for k, v in replay.metrics["residual_tip"].items()})
+
+# %%
+# The command line runs the same designs: ``flexarm optimize --offset X Y Z --offset ...
+# --robust worst|mean [--closed-loop] --json`` (:ref:`cli`).
