@@ -67,13 +67,6 @@ nitpick_ignore_regex = [
     # private base classes (show-inheritance names them; they are not documented)
     (r"py:class", r"flexarm\.\w+\._\w+"),
 ]
-nitpick_ignore = [
-    # short references in modules that issues 13 and 14 rewrite (optimize.py, linearize.py):
-    # they resolve on their module's page, not on the flexarm.<name> page; to be qualified
-    # after the merge
-    ("py:class", "Quantities"),
-    ("py:func", "static_input"),
-]
 
 sphinx_gallery_conf = {
     "examples_dirs": ["examples"],

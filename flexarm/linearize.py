@@ -48,7 +48,7 @@ def linearize(model, q, qd=None, tau=None, rigid=False, outputs=None):
         Rates (default zero).
     tau : array_like, optional
         Joint inputs; by default the static input that holds the joints of q
-        (:func:`static_input`). For a true equilibrium of the flexible model pass
+        (:func:`.static_input`). For a true equilibrium of the flexible model pass
         ``model.static_equilibrium(q)`` as q.
     rigid : bool
         Remove the flexible coordinates (the paper's rigid sub-model).

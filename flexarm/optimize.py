@@ -14,7 +14,7 @@ its transcription code and ``problem.solve(method)`` returns a :class:`Trajector
 CasADi Opti builds the NLP and IPOPT solves it. Start and end are by default static
 equilibria of the flexible model under gravity (the sagged shape) at rest; after T the input
 holds the arm there. User terms (:class:`Term`, :class:`PathConstraint`) are CasADi
-expressions of the model's named :class:`Quantities`. Every solution should be checked by ``flexarm.verify`` (a CVODES replay) before it
+expressions of the model's named :class:`.Quantities`. Every solution should be checked by ``flexarm.verify`` (a CVODES replay) before it
 is trusted.
 """
 
@@ -190,7 +190,7 @@ class Quantities:
 
 
 def _user_function(model, expression, what):
-    """CasADi Function (q, qd, tau) -> the user's expression of :class:`Quantities`, the
+    """CasADi Function (q, qd, tau) -> the user's expression of :class:`.Quantities`, the
     model's parameters bound; one OptimizationError sentence when it cannot be built."""
     s = model.equations.symbols
     q, qd = ca.SX.sym("q", model.nq), ca.SX.sym("qd", model.nq)
@@ -207,14 +207,14 @@ def _user_function(model, expression, what):
 @dataclass
 class PathConstraint:
     """A user's path constraint ``lower <= expression(v) <= upper`` at every node and
-    collocation point of the manoeuvre, ``v`` the model's named :class:`Quantities`, e.g. a
+    collocation point of the manoeuvre, ``v`` the model's named :class:`.Quantities`, e.g. a
     corridor on the tip's height: ``PathConstraint(lambda v: v["tip_position"][2],
     upper=0.49)``.
 
     Attributes
     ----------
     expression : callable
-        ``v -> CasADi expression`` (scalar or vector) of the :class:`Quantities` ``v``.
+        ``v -> CasADi expression`` (scalar or vector) of the :class:`.Quantities` ``v``.
     lower, upper : float
         Bounds on every entry.
     name : str
@@ -234,7 +234,7 @@ class PathConstraint:
 @dataclass
 class Term:
     """A user's objective term, ``weight`` times the squared norm of ``expression(v)``
-    (``v`` the model's named :class:`Quantities`), integrated over the manoeuvre
+    (``v`` the model's named :class:`.Quantities`), integrated over the manoeuvre
     (``at="path"``, by the transcription's own quadrature) or taken at its end
     (``at="end"``). E.g. the tip's height kept low: ``Term(lambda v: v["tip_position"][2] -
     0.4, weight=10)``; the tip's speed at T: ``Term(lambda v: v["tip_velocity"], at="end")``.
@@ -242,7 +242,7 @@ class Term:
     Attributes
     ----------
     expression : callable
-        ``v -> CasADi expression`` of the :class:`Quantities` ``v``.
+        ``v -> CasADi expression`` of the :class:`.Quantities` ``v``.
     weight : float
     at : {"path", "end"}
     name : str
@@ -336,7 +336,7 @@ class Collocation(Transcription):
             raise OptimizationError(f"the collocation degree must be 1 to 9, got {self.degree!r}.")
 
     def transcribe(self, opti, model, U, h, scales, q_start, heavy):
-        """See :meth:`Transcription.transcribe`."""
+        """See :meth:`.Transcription.transcribe`."""
         m, N, d = model, self.N, self.degree
         n = m.nq
         p = ca.DM(m.dynamics.parameter_values)
@@ -401,7 +401,7 @@ class MultipleShooting(Transcription):
     steps: int = 2
 
     def transcribe(self, opti, model, U, h, scales, q_start, heavy):
-        """See :meth:`Transcription.transcribe` (``heavy`` is unused: the integrator's
+        """See :meth:`.Transcription.transcribe` (``heavy`` is unused: the integrator's
         derivatives are CasADi's)."""
         m, N = model, self.N
         n, nj = m.nq, m.ntau
@@ -578,7 +578,7 @@ def _feedback_functions(ctrl, model):
 
 
 class PTPProblem:
-    """A point-to-point manoeuvre, declared once and solved by any :class:`Transcription`
+    """A point-to-point manoeuvre, declared once and solved by any :class:`.Transcription`
     (rockit's split of problem and method).
 
     Parameters
