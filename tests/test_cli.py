@@ -116,11 +116,12 @@ def test_cli_optimize_offset_from_the_centred_solution(tmp_path):
 
 @pytest.mark.slow
 def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path):
-    """Two payloads, the LQI inside the NLP (T / N = 16.7 ms, a stable sampling): today's
-    keys plus one ``cases`` entry per payload with its own replay's residual; the summary
-    records the closed loop."""
-    out = run("optimize", *SMALL, "--T", "1.0", "--N", "60", "--offset", "0", "0", "0",
-              "--offset", "0", "-0.05", "0", "--closed-loop", "--out", str(tmp_path), "--json")
+    """Two payloads, the LQI inside the NLP (T / N = 16.7 ms, a stable sampling; the short
+    0.6-s move and 0.2-s hold keep it to a minute): today's keys plus one ``cases`` entry per
+    payload with its own replay's residual; the summary records the closed loop."""
+    out = run("optimize", *SMALL, "--T", "0.6", "--N", "36", "--hold", "0.2", "--offset", "0",
+              "0", "0", "--offset", "0", "-0.05", "0", "--closed-loop", "--out", str(tmp_path),
+              "--json")
     assert "Traceback" not in out.stderr
     data = json.loads(out.stdout)
     for key in ("status", "T", "solve_s", "nlp_iterations", "residual_tip", "lqi_residual_tip"):
