@@ -19,7 +19,7 @@ from .errors import ControllerError
 from .io import check_writable_dir, dumps_json, ensure_dir, versions, write_text_atomic
 from .model import load_model
 from .metrics import tip_summary
-from .outputs import TIP_KEYS, tip_deformation
+from .outputs import TIP_KEYS, static_tip
 from .simulate import simulate
 
 __all__ = ["compare", "comparison_rows"]
@@ -32,9 +32,7 @@ def comparison_rows(model, results, move_time):
     for label, res in results.items():
         described = res.metadata.get("controller", {}) or {}
         ref = (described.get("reference") or {}).get("target")
-        q_t = np.zeros(model.nq)
-        q_t[:model.ntau] = ref if ref is not None else res.q[-1, :model.ntau]
-        static = tip_deformation(model, model.static_equilibrium(q_t))
+        static = static_tip(model, ref if ref is not None else res.q[-1, :model.ntau])
         row = {"controller": label, "kind": described.get("kind", "open loop"),
                "status": res.status, "message": res.message, "wall_s": res.wall_s}
         # a run that ended early (stroke, integrator) has no residual to compare
@@ -206,9 +204,7 @@ def _write(model, results, rows, move_time, spec, tf, limits, out, plots):
     if plots:
         from .plots import plot_joints_and_inputs, plot_residuals, plot_tip_histories
 
-        q_t = np.zeros(model.nq)
-        q_t[:model.ntau] = spec["target"]
-        static = tip_deformation(model, model.static_equilibrium(q_t))
+        static = static_tip(model, spec["target"])
         fields = model.tip_fields()
         files["tip"] = str(plot_tip_histories(results, out / "tip.png", mark_time=move_time,
                                               title=f"{model.name}: tip deformation",

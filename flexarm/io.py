@@ -14,8 +14,8 @@ from pathlib import Path
 
 from .errors import OutputError
 
-__all__ = ["atomic_path", "write_text_atomic", "versions", "ensure_dir", "check_writable_dir", "json_safe",
-           "dumps_json", "sha256_file", "RunLock", "remove_stale_temporaries", "LOCK_NAME",
+__all__ = ["atomic_path", "write_text_atomic", "versions", "ensure_dir", "check_writable_dir",
+           "json_safe", "dumps_json", "sha256_file", "RunLock", "remove_stale_temporaries", "LOCK_NAME",
            "flatten_case", "case_columns"]
 
 LOCK_NAME = ".flexarm.lock"

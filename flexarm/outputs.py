@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import StateError
 
-__all__ = ["Outputs", "tip_indices", "tip_deformation", "TIP_KEYS"]
+__all__ = ["Outputs", "tip_indices", "tip_deformation", "static_tip", "TIP_KEYS"]
 
 TIP_KEYS = ("u", "v", "phi")
 
@@ -52,6 +52,26 @@ def tip_deformation(model, q):
     q = np.asarray(q)
     idx = tip_indices(model)
     return {k: (q[v].sum(axis=0) if v else np.zeros(q.shape[1:])) for k, v in idx.items()}
+
+
+def static_tip(model, joints):
+    """The tip deformation at rest under gravity with the joints at ``joints``: the reference
+    of the settling times and residual vibrations (:mod:`flexarm.metrics`).
+
+    Parameters
+    ----------
+    model : flexarm.Model
+    joints : array_like
+        One value per joint (rad or m).
+
+    Returns
+    -------
+    dict of float
+        ``u``, ``v``, ``phi`` as :func:`tip_deformation` gives them.
+    """
+    q = np.zeros(model.nq)
+    q[:model.ntau] = joints
+    return tip_deformation(model, model.static_equilibrium(q))
 
 
 class Outputs:

@@ -294,7 +294,7 @@ def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
     SHA-256); returns its row. A bad case is a status, never an exception; Ctrl-C is an
     interrupt, never a status (nothing is written)."""
     from .interrupts import interrupted
-    from .outputs import tip_deformation
+    from .outputs import static_tip
     from .ptp import simulate_task
 
     cid = case_id(overrides)
@@ -311,9 +311,7 @@ def run_case(model_spec, controller_spec, overrides, cases_dir, rec):
                             recipe_id=rec["recipe_id"])
         path = res.save(cases_dir / f"{cid}.npz")
         npz_sha = sha256_file(path)
-        q_target = np.zeros(model.nq)
-        q_target[:model.ntau] = spec["target"]
-        row = case_metrics(res, tip_deformation(model, model.static_equilibrium(q_target)))
+        row = case_metrics(res, static_tip(model, spec["target"]))
     except FlexarmError as exc:
         row = {m: float("nan") for m in SUMMARY_METRICS}
         row.update(status="bad_parameters", message=str(exc),

@@ -17,7 +17,7 @@ import numpy as np
 
 from .controllers import tracking
 from .metrics import residual_amplitudes
-from .outputs import tip_deformation
+from .outputs import static_tip, tip_deformation
 from .references import trajectory_reference
 from .simulate import simulate
 
@@ -144,9 +144,7 @@ def lqi_step(model, controller, start, T, hold=1.0, dt=None, rtol=1e-10, atol=1e
     res = simulate(model, start, T + hold, dt, controller=controller, rtol=rtol, atol=atol,
                    max_steps=500000)
     target = controller.reference.target if controller.reference is not None else None
-    q_t = np.zeros(model.nq)
-    q_t[:model.ntau] = target if target is not None else res.q[-1, :model.ntau]
-    static = tip_deformation(model, model.static_equilibrium(q_t))
+    static = static_tip(model, target if target is not None else res.q[-1, :model.ntau])
     res.metrics.update(residual_tip=residual_amplitudes(res.t, res.tip, T, static),
                        peak_tip=_peaks(res.t, res.tip, T),
                        peak_tau=np.max(np.abs(res.tau), axis=0).tolist())
