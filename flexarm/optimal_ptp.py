@@ -54,7 +54,8 @@ def centred_overrides(model):
 def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, T=1.5, N=100,
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
-                    progress=False, out=None, run_id=None, closed_loop=False):
+                    progress=False, out=None, run_id=None, closed_loop=False,
+                    loop="sampled"):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
@@ -72,8 +73,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
 
     With ``closed_loop`` the LQI designed on each model is inside the NLP (a closed-loop
     design, :class:`~flexarm.PTPProblem`'s ``feedback``): every case is transcribed under its
-    own LQI, sampled at the input intervals and following the nominal case's path with the
-    optimised input as feedforward, and every replay closes the same loop.
+    own LQI (``loop``: ``"sampled"`` at the input intervals, or ``"continuous"`` at every
+    collocation point, as :class:`~flexarm.PTPProblem` says) following the nominal case's path
+    with the optimised input as feedforward, and every replay closes the same loop.
 
     With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
     ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
@@ -112,7 +114,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
                            f"not {type(warm_start).__name__}.")
     feedback = ctrls if closed_loop else None
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
-                        robust=robust, warm_start=warm, feedback=feedback, **kw)
+                        robust=robust, warm_start=warm, feedback=feedback, loop=loop, **kw)
     base = {
         "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,
@@ -121,7 +123,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "start": list(spec["start"]), "target": list(spec["target"]),
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
-        "closed_loop": bool(closed_loop),
+        "closed_loop": bool(closed_loop), "loop": loop if closed_loop else None,
         "objective": dict({k: v for k, v in asdict(objective).items() if k != "terms"},
                           terms=[t.name for t in objective.terms]),
         "limits": asdict(limits),

@@ -275,6 +275,12 @@ class _Grid:
     points: list
     integrate: object
     set_initial: object
+    X_points: object = None  # the states at the collocation points (2n x N d), where a
+    # continuous law acts on a per-point input
+    collocate: object = None  # collocate(nodes, points, rates): an added state (the
+    # controller's) integrated by the same scheme
+
+
 
 
 class Transcription:
@@ -291,8 +297,17 @@ class Transcription:
         if self.N < 2:
             raise OptimizationError("N must be at least 2 intervals.")
 
+    def law_fractions(self):
+        """Where in each interval a continuous feedback law acts (fractions of the interval,
+        0 excluded): its input is then a variable at each of these points."""
+        raise OptimizationError(f"{type(self).__name__} cannot hold a continuous feedback law "
+                                "inside the NLP (its input is constant on each interval); use "
+                                "Collocation, or loop='sampled'.")
+
     def transcribe(self, opti, model, U, h, scales, q_start, heavy):
-        """Impose ``model``'s dynamics under the inputs U (nj x N) on intervals of length h.
+        """Impose ``model``'s dynamics under the inputs U (nj x N, constant on each interval;
+        or nj x N len(:meth:`law_fractions`), one at each of those points) on intervals of
+        length h.
 
         Parameters
         ----------
@@ -335,6 +350,10 @@ class Collocation(Transcription):
                 or not 1 <= self.degree <= 9:
             raise OptimizationError(f"the collocation degree must be 1 to 9, got {self.degree!r}.")
 
+    def law_fractions(self):
+        """The collocation points (a continuous law acts at each)."""
+        return _collocation_coefficients(self.degree, self.scheme)[0][1:]
+
     def transcribe(self, opti, model, U, h, scales, q_start, heavy):
         """See :meth:`.Transcription.transcribe`."""
         m, N, d = model, self.N, self.degree
@@ -351,7 +370,8 @@ class Collocation(Transcription):
         # the compiled residual when IPOPT gets the point-by-point derivatives (its values only
         # are used); CasADi's own AD needs the symbolic one (the compiled one has no exact AD)
         implicit = m.equations.implicit(compiled=heavy is not None).map(N * d)
-        Uc = ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
+        per_point = U.shape[1] == N * d
+        Uc = U if per_point else ca.horzcat(*[ca.repmat(U[:, k], 1, d) for k in range(N)])
         Z = ca.vertcat(Xc[:n, :], Xc[n:, :], A, Uc)  # the points' arguments (q, qd, qdd, tau)
         raw = implicit(Xc[:n, :], Xc[n:, :], A, Uc, ca.repmat(p, 1, N * d))
         # each row scaled so that its largest coefficient of the scaled accelerations is one:
@@ -363,18 +383,23 @@ class Collocation(Transcription):
         opti.subject_to(constraint)
         if heavy is not None:
             heavy.append(_Residuals(m, Z, row_scale, constraint, raw))
-        for k in range(N):
-            pts = [X[:, k]] + [Xc[:, k * d + j] for j in range(d)]
-            for j in range(1, d + 1):
-                xp = sum(C[r, j] * pts[r] for r in range(d + 1))
-                col = k * d + j - 1
-                opti.subject_to(xp[:n] == h * Xc[n:, col])
-                opti.subject_to(xp[n:] == h * A[:, col])
-            opti.subject_to(X[:, k + 1] == sum(D[r] * pts[r] for r in range(d + 1)))
-        U_nodes = ca.horzcat(U, U[:, -1])
+        def collocate(nodes, pts, rates):  # nodes (. x N+1), pts and rates (. x N d)
+            for k in range(N):
+                z = [nodes[:, k]] + [pts[:, k * d + j] for j in range(d)]
+                for j in range(1, d + 1):
+                    opti.subject_to(sum(C[r, j] * z[r] for r in range(d + 1))
+                                    == h * rates[:, k * d + j - 1])
+                opti.subject_to(nodes[:, k + 1] == sum(D[r] * z[r] for r in range(d + 1)))
+
+        # x' = (qd, qdd): positions from the rates, rates from the accelerations
+        collocate(X, Xc, ca.vertcat(Xc[n:, :], A))
+        # the input at the nodes: per point, the last point's of the interval before (Radau's
+        # last point is the node)
+        U_nodes = ca.horzcat(Uc[:, 0], Uc[:, d - 1::d]) if per_point else ca.horzcat(U, U[:, -1])
 
         def integrate(f):  # the collocation quadrature (weights B on the points)
-            return h * sum(B[j] * ca.sum2(f(Xc[:, j - 1::d], U)) for j in range(1, d + 1))
+            return h * sum(B[j] * ca.sum2(f(Xc[:, j - 1::d], Uc[:, j - 1::d]))
+                           for j in range(1, d + 1))
 
         Sv = np.array(S).ravel()
 
@@ -388,7 +413,7 @@ class Collocation(Transcription):
             opti.set_initial(Xcv, np.vstack([q, qd]) / Sv[:, None])
             opti.set_initial(Av, qdd / (100 * scales)[:, None])
 
-        return _Grid(X, [(X, U_nodes), (Xc, Uc)], integrate, set_initial)
+        return _Grid(X, [(X, U_nodes), (Xc, Uc)], integrate, set_initial, Xc, collocate)
 
 
 @dataclass
@@ -436,7 +461,9 @@ class Trajectory:
     """An optimised manoeuvre: time grid, states at the interval ends, piecewise-constant
     inputs (plus the holding input after T), IPOPT's statistics and status. In a closed-loop
     design ``tau`` is the feedforward (the reference's input), the reference is the first
-    model's states, and ``applied`` holds each model's input (the law's output)."""
+    model's states, ``applied`` holds each model's input (the law's output) at the times
+    ``applied_t``, and ``loop`` says how the law acted (``"continuous"``: at the collocation
+    points; ``"sampled"``: at the interval starts, held)."""
 
     t: np.ndarray
     q: np.ndarray  # (N+1, nq) per model: list when robust
@@ -453,8 +480,10 @@ class Trajectory:
     models: list = field(default_factory=list)
     targets: list = field(default_factory=list)  # per model: the static equilibrium at the end
     metadata: dict = field(default_factory=dict)
-    closed_loop: bool = False  # the feedback was inside the NLP (sampled at the intervals)
+    closed_loop: bool = False  # the feedback was inside the NLP
     applied: list = field(default_factory=list)  # closed loop: per model the input applied
+    applied_t: np.ndarray = field(default_factory=lambda: np.zeros(0))  # ... at these times
+    loop: str = ""  # closed loop: "continuous" or "sampled"
 
     @property
     def target_q(self):
@@ -475,10 +504,13 @@ class Trajectory:
         meta = dict(self.metadata, status=self.status, message=self.message, T=self.T,
                     solve_s=self.solve_s, iterations=self.iterations, objective=self.objective,
                     stats=self.stats, models=self.models, robust=robust,
-                    closed_loop=self.closed_loop)
+                    closed_loop=self.closed_loop, loop=self.loop)
+        nj = self.tau.shape[1]
         arrays = {"t": self.t, "tau": self.tau, "tau_hold": self.tau_hold,
                   "q": np.array(self.q), "qd": np.array(self.qd), "targets": np.array(self.targets),
-                  "applied": np.array(self.applied).reshape(len(self.applied), *self.tau.shape)}
+                  "applied": np.array(self.applied, float).reshape(
+                      len(self.applied), -1 if self.applied else 0, nj),
+                  "applied_t": np.asarray(self.applied_t, float)}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, metadata=np.array(json.dumps(meta, default=float)),
@@ -496,9 +528,12 @@ class Trajectory:
             keys = ("status", "message", "T", "solve_s", "iterations", "objective", "stats",
                     "models")
             applied = list(data["applied"]) if "applied" in data else []
+            applied_t = data["applied_t"] if "applied_t" in data else np.zeros(0)
             return Trajectory(t=data["t"], q=q, qd=qd, tau=data["tau"], tau_hold=data["tau_hold"],
                               targets=list(data["targets"]), metadata=meta,
                               closed_loop=bool(meta.get("closed_loop", False)), applied=applied,
+                              applied_t=applied_t,
+                              loop=meta.get("loop", "sampled" if meta.get("closed_loop") else ""),
                               **{k: meta[k] for k in keys})
 
     def input_at(self, t):
@@ -507,6 +542,26 @@ class Trajectory:
             return self.tau_hold
         k = min(int(t / (self.T / self.tau.shape[0])), self.tau.shape[0] - 1)
         return self.tau[k]
+
+
+def _hermite(X, n, k, s, h):
+    """The cubic Hermite interpolation of the node states X (2n x N+1: positions and rates)
+    at fraction s of interval k (arrays of the points): positions and their derivative,
+    2n x len(k), as :func:`flexarm.trajectory_reference` interpolates."""
+    k = np.asarray(k).tolist()
+    k1 = (np.asarray(k) + 1).tolist()
+    s = ca.DM(np.asarray(s, float)).T
+    q0, v0, q1, v1 = X[:n, k], X[n:, k], X[:n, k1], X[n:, k1]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, \
+        s**3 - s**2
+    d00, d10, d01, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+
+    def rows(c):  # one coefficient per column, broadcast over the rows
+        return ca.repmat(c, n, 1)
+
+    q = rows(h00) * q0 + h * rows(h10) * v0 + rows(h01) * q1 + h * rows(h11) * v1
+    qd = (rows(d00) * q0 + rows(d01) * q1) / h + rows(d10) * v0 + rows(d11) * v1
+    return ca.vertcat(q, qd)
 
 
 def _rest_state(model, joints):
@@ -606,9 +661,9 @@ class PTPProblem:
         variable, which keeps the NLP smooth).
     feedback : Controller or list of Controller, optional
         Closed-loop design: each model's input is this controller's law (one per model, or one
-        for all), sampled at the input intervals (zero-order hold, its states by forward
-        Euler, as :func:`flexarm.simulate` runs a sampled controller), following the first
-        model's trajectory with the feedforward as its reference input. The first model ends
+        for all), following the first model's trajectory (cubic Hermite interpolation of its
+        interval ends, as :func:`flexarm.trajectory_reference` gives it to
+        :func:`flexarm.simulate`) with the feedforward as its reference input. The first model ends
         at rest at its static equilibrium at the target with its controller holding it there
         (the law gives its holding input at T); the others, which the loop settles after T,
         pay ``objective.terminal`` times what is left to settle: their energy left plus the
@@ -619,10 +674,19 @@ class PTPProblem:
         ``"all"``: in a closed-loop design every model must end at rest, held (hard
         constraints; IPOPT crawls on them: the integrator of each loop must be at its
         steady state at T, which only the plants' differences can steer).
+    loop : {"sampled", "continuous"}
+        How the feedback acts inside the NLP. ``"sampled"``: the law at the interval starts,
+        held over the interval, its states by forward Euler, as ``controller.sampled(T / N)``
+        runs (refused when that sampled loop is unstable). ``"continuous"``: the law at
+        every collocation point, its states collocated with the plant's, as the continuous
+        controller runs in :func:`flexarm.simulate` (:class:`Collocation` only; its replay
+        agrees with the NLP 10x closer, but IPOPT converges on it less often: see the
+        README).
     """
 
     def __init__(self, models, start, target, horizon=1.5, objective=None, limits=None,
-                 constraints=None, robust="mean", feedback=None, end_rest="nominal"):
+                 constraints=None, robust="mean", feedback=None, end_rest="nominal",
+                 loop="sampled"):
         from .model import Model
 
         models = list(models) if isinstance(models, (list, tuple)) else [models]
@@ -646,6 +710,9 @@ class PTPProblem:
         if end_rest not in ("nominal", "all"):
             raise OptimizationError(f"end_rest must be 'nominal' or 'all', not {end_rest!r}.")
         self.end_rest = end_rest
+        if loop not in ("continuous", "sampled"):
+            raise OptimizationError(f"loop must be 'continuous' or 'sampled', not {loop!r}.")
+        self.loop = loop
         if horizon is None or (isinstance(horizon, str) and horizon == "free"):
             self.T = None
         elif isinstance(horizon, str) or isinstance(horizon, bool) or \
@@ -738,7 +805,9 @@ class PTPProblem:
             raise OptimizationError(
                 f"too few intervals: the end fixes {needed} values, which {N} intervals of {nj} "
                 f"inputs cannot meet; use N >= {int(np.ceil(needed / nj))}.")
-        if self.closed_loop and not free_T:
+        fractions = method.law_fractions() if self.closed_loop and self.loop == "continuous" \
+            else None
+        if self.closed_loop and self.loop == "sampled" and not free_T:
             rho = self.sampled_spectral_radius(self.T / N)
             if rho >= 1.0:
                 raise OptimizationError(
@@ -771,15 +840,26 @@ class PTPProblem:
             if hold is None and i == 0:
                 hold = ca.DM(tauT) if rest_end else U[:, -1]
             Ui = U
-            if self.closed_loop:
-                Ui = opti.variable(nj, N)  # the input the drives apply: the controller's law
-                opti.subject_to(opti.bounded(-bound, Ui, bound))
+            if self.closed_loop:  # the input the drives apply: the controller's law
+                K = N if fractions is None else N * len(fractions)
+                Ui = opti.variable(nj, K)
+                opti.subject_to(opti.bounded(-tau_max[:, None] @ np.ones((1, K)), Ui,
+                                             tau_max[:, None] @ np.ones((1, K))))
             grid = method.transcribe(opti, m, Ui, h, _scales(m, np.array([q0, qT])), q0, heavy)
             X = grid.X
             opti.subject_to(X[:, 0] == x0)
             vib = grid.integrate(lambda Z, Uz, m=m: _vibration_rate(m, Z, objective))
             if self.closed_loop:
-                held = self._close_loop(opti, i, m, X, Ui, U, hold, cases, h, N, x0, tauT, Tv)
+                law, nc = self._laws[i], self.feedback[i].n_states
+                xc0 = np.asarray(self.feedback[i].initial_state(x0), float).ravel()
+                Xr = X if i == 0 else cases[0][1]  # the reference: the first model's nodes
+                Xc = self._close_loop(opti, law, nc, grid, Ui, Xr, U, h, N, xc0, fractions)
+                # the law's output at T less the model's holding input, in units of the input
+                # bounds (zero: the controller holds the model where it is)
+                q_end = cases[0][3] if i else qT
+                u_end, _ = law(Tv, X[:, N], Xc[:, N], q_end[:nj], np.zeros(nj), hold,
+                               np.concatenate([q_end, np.zeros(n)]))
+                held = ca.DM(1.0 / np.asarray(limits.tau, float)) * (u_end - tauT)
                 if i == 0 or self.end_rest == "all":  # at rest, its controller holding it
                     opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(n)]))
                     opti.subject_to(held == 0)
@@ -817,7 +897,7 @@ class PTPProblem:
             tau_guess = at(np.linspace(0, T0, N + 1)[:-1] + 0.5 * T0 / N, np.arange(N))[3]
             opti.set_initial(U, tau_guess)
             if self.closed_loop:
-                opti.set_initial(Ui, tau_guess)
+                opti.set_initial(Ui, np.repeat(tau_guess, Ui.shape[1] // N, axis=1))
         if self.closed_loop:
             opti.set_initial(hold, cases[0][5])
         if self.robust == "worst" and len(vib_terms) > 1:
@@ -834,19 +914,19 @@ class PTPProblem:
         if free_T:
             J = J + objective.time * Tv
         opti.minimize(J)
-        return self._run(opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress,
-                         verbose, free_T)
+        traj = self._run(opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress,
+                         verbose, free_T, fractions)
+        return traj
 
-    def _close_loop(self, opti, i, m, X, Ui, U, hold, cases, h, N, x0, tauT, Tv):
-        """Model i's input is the sampled law following the first model's node states, with
-        the feedforward U as the reference's input; its states by forward Euler. Returns the
-        law's output at T less the model's holding input, in units of the input bounds (zero:
-        the controller holds the model where it is)."""
-        n, nj = m.nq, m.ntau
-        law, ctrl = self._laws[i], self.feedback[i]
-        nc = ctrl.n_states
-        Xr = X if i == 0 else cases[0][1]
-        xc0 = np.asarray(ctrl.initial_state(x0), float).ravel()
+    def _close_loop(self, opti, law, nc, grid, Ui, ref, ff, h, N, xc0, fractions):
+        """Make the input Ui of one model's grid the law following the reference node states
+        ``ref`` (2n x N+1) with the feedforward ``ff`` (nj x N) as the reference's input: at
+        the interval starts with its states by forward Euler (``fractions`` None: sampled), or
+        at the collocation points ``fractions`` with its states collocated (continuous).
+        Returns the controller's states at the nodes (nc x N+1, from ``xc0``)."""
+        X = grid.X
+        n2 = X.shape[0]
+        n, nj = n2 // 2, Ui.shape[0]
         if nc:
             Xcv = opti.variable(nc, N + 1)
             Xc = 1e-2 * Xcv  # integrals of joint errors: rad s, about 1e-2
@@ -854,19 +934,33 @@ class PTPProblem:
             opti.subject_to(Xc[:, 0] == xc0)
         else:
             Xc = ca.MX.zeros(0, N + 1)
-        t = ca.linspace(ca.MX(0), Tv, N + 1).T if isinstance(Tv, ca.MX) else \
-            ca.DM(np.linspace(0, Tv, N + 1)).T
-        u, xcd = law.map(N)(t[:, :N], X[:, :N], Xc[:, :N], Xr[:nj, :N], Xr[n:n + nj, :N], U,
-                            Xr[:, :N])
+        t = ca.linspace(ca.MX(0), h * N, N + 1).T if isinstance(h, ca.MX) else \
+            ca.DM(np.linspace(0, h * N, N + 1)).T
         # rows in units of the input bounds (the law's gains reach 1e4 N m/rad)
         scale = ca.DM(1.0 / np.asarray(self.limits.tau, float))
+        if fractions is None:  # sampled: the law at the interval starts, held
+            u, xcd = law.map(N)(t[:, :N], X[:, :N], Xc[:, :N], ref[:nj, :N], ref[n:n + nj, :N],
+                                ff, ref[:, :N])
+            opti.subject_to(ca.diag(scale) @ (Ui - u) == 0)
+            if nc:
+                opti.subject_to((Xc[:, 1:] - Xc[:, :N] - h * xcd) / 1e-2 == 0)
+            return Xc
+        d = len(fractions)  # continuous: the law at every collocation point
+        k = np.repeat(np.arange(N), d)
+        s = np.tile(fractions, N)
+        r = _hermite(ref, n, k, s, h)
+        if nc:
+            Xcpv = opti.variable(nc, N * d)
+            opti.set_initial(Xcpv, np.repeat(xc0[:, None] / 1e-2, N * d, axis=1))
+            Xcp = 1e-2 * Xcpv
+        else:
+            Xcp = ca.MX.zeros(0, N * d)
+        u, xcd = law.map(N * d)(t[:, k.tolist()] + h * ca.DM(s).T, grid.X_points, Xcp,
+                                r[:nj, :], r[n:n + nj, :], ff[:, k.tolist()], r)
         opti.subject_to(ca.diag(scale) @ (Ui - u) == 0)
         if nc:
-            opti.subject_to((Xc[:, 1:] - Xc[:, :N] - h * xcd) / 1e-2 == 0)
-        q_end = cases[0][3] if i else _rest_state(m, self.target[0])[0]
-        u_end, _ = law(t[:, N], X[:, N], Xc[:, N], q_end[:nj], np.zeros(nj), hold,
-                       np.concatenate([q_end, np.zeros(n)]))
-        return scale * (u_end - tauT)
+            grid.collocate(Xcv, Xcpv, xcd / 1e-2)
+        return Xc
 
     def sampled_spectral_radius(self, h):
         """The largest spectral radius, over the models, of each closed loop sampled every h
@@ -892,7 +986,7 @@ class PTPProblem:
         return worst
 
     def _run(self, opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress, verbose,
-             free_T):
+             free_T, fractions):
         options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6,
                    "ipopt.print_level": 5 if verbose else 0, "print_time": False,
                    "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
@@ -930,15 +1024,20 @@ class PTPProblem:
             message = _explain(message)
         Tval = float(getter(Tv)) if free_T else float(self.T)
         nj = self.models[0].ntau
+        nodes = np.linspace(0, Tval, N + 1)
+        applied_t = np.zeros(0)
+        if self.closed_loop:
+            applied_t = nodes[:-1] if fractions is None else \
+                (np.repeat(np.arange(N), len(fractions)) + np.tile(fractions, N)) * Tval / N
         qs, qds, applied = [], [], []
         for m, X, *_, Ui in cases:
             Xv = np.array(getter(X))
             qs.append(Xv[: m.nq].T)
             qds.append(Xv[m.nq:].T)
-            applied.append(np.array(getter(Ui)).reshape(nj, N).T)
+            applied.append(np.array(getter(Ui)).reshape(nj, -1).T)
         one = len(qs) == 1
         return Trajectory(
-            t=np.linspace(0, Tval, N + 1), q=qs[0] if one else qs, qd=qds[0] if one else qds,
+            t=nodes, q=qs[0] if one else qs, qd=qds[0] if one else qds,
             tau=np.array(getter(U)).reshape(nj, N).T,
             tau_hold=np.array(hold if isinstance(hold, ca.DM) else getter(hold)).ravel(), T=Tval, status=status, message=message,
             solve_s=solve_s, iterations=int(stats.get("iter_count", -1)),
@@ -946,7 +1045,8 @@ class PTPProblem:
             stats={k: stats[k] for k in stats if k in ("return_status", "iter_count", "success")
                    or k.startswith(("t_wall_nlp", "n_call_nlp"))},
             models=[m.name for m in self.models], targets=[c[3] for c in cases],
-            closed_loop=self.closed_loop, applied=applied if self.closed_loop else [])
+            closed_loop=self.closed_loop, applied=applied if self.closed_loop else [],
+            applied_t=applied_t, loop=self.loop if self.closed_loop else "")
 
 
 def _method(transcription, N):
@@ -963,7 +1063,7 @@ def _method(transcription, N):
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                  transcription="collocation", cases=None, models=None, robust="mean",
                  ipopt_options=None, derivatives="pointwise", warm_start=None, progress=False,
-                 verbose=False, constraints=None, feedback=None):
+                 verbose=False, constraints=None, feedback=None, loop="sampled"):
     """Optimise the joint inputs of a manoeuvre on the full flexible model: a thin wrapper of
     :class:`PTPProblem` and :meth:`PTPProblem.solve`.
 
@@ -995,6 +1095,8 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
     constraints : list of PathConstraint, optional
     feedback : Controller or list of Controller, optional
         A closed-loop design (see :class:`PTPProblem`).
+    loop : {"sampled", "continuous"}
+        How the feedback acts inside the NLP (see :class:`PTPProblem`).
 
     Returns
     -------
@@ -1006,7 +1108,7 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         models = [model.with_overrides(c) for c in cases]
     models = list(models) if models else [model]
     problem = PTPProblem(models, start, target, "free" if T is None else T, objective, limits,
-                         constraints, robust, feedback)
+                         constraints, robust, feedback, loop=loop)
     return problem.solve(_method(transcription, N), guess=warm_start,
                          ipopt_options=ipopt_options, derivatives=derivatives, progress=progress,
                          verbose=verbose)

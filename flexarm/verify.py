@@ -90,8 +90,9 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
         equilibrium at the target (for an input designed on another model).
     feedback : Controller, optional
         The controller a closed-loop design (``traj.closed_loop``) put inside its NLP: it
-        runs sampled at the input intervals, following the first model's trajectory with the
-        feedforward as its reference input, as in the NLP.
+        runs as there (sampled at the input intervals, or continuous when ``traj.loop`` is
+        ``"continuous"``), following the first model's trajectory with the feedforward as its
+        reference input.
 
     Returns
     -------
@@ -106,7 +107,8 @@ def replay(model, traj, index=0, hold=1.0, substeps=10, rtol=1e-10, atol=1e-10,
     if feedback is None:
         loop = {"feedforward": trajectory_reference(traj, index)}
     else:
-        loop = {"controller": tracking(feedback.sampled(h), trajectory_reference(traj, 0))}
+        law = feedback if traj.loop == "continuous" else feedback.sampled(h)
+        loop = {"controller": tracking(law, trajectory_reference(traj, 0))}
     res = simulate(model, q_nlp[0], traj.T + hold, h / substeps, qd0=qd_nlp[0], rtol=rtol,
                    atol=atol, max_steps=500000, **loop)
     return _measure(model, res, traj, q_nlp, target)

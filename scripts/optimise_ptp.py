@@ -3,6 +3,7 @@
 LQI step of equal duration, also with the payload offset.
 
     python3 scripts/optimise_ptp.py [--T 1.5] [--N 100] [--out results/optimise] [--robust]
+                                    [--loop sampled|continuous]
 
 The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
 
@@ -18,7 +19,10 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
    the offset payload with the centred design's tracked by the LQI there. (Measured at
    N = 100: the robust design converges in 10 iterations, but its offset case rings 17x more
    (v) than the centred design tracked by the continuous LQI: the LQI sampled at T / N =
-   15 ms inside the NLP is a weaker loop than the continuous one the tracking row uses.)
+   15 ms inside the NLP is a weaker loop than the continuous one the tracking row uses.
+   ``--loop continuous`` puts the continuous LQI inside the NLP, started from the centred
+   design: 10 iterations, 13 s, and the offset case still rings 3-6x more than the centred
+   design tracked there.)
 
 ``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
 both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.
@@ -50,6 +54,10 @@ def main(argv=None):
     parser.add_argument("--out", default="results/optimise")
     parser.add_argument("--robust", action="store_true",
                         help="also optimise one feedforward for both payloads in closed loop")
+    parser.add_argument("--loop", choices=("sampled", "continuous"), default="sampled",
+                        help="how the LQI acts inside the robust NLP: at the input intervals "
+                             "(default) or at every collocation point, started from the "
+                             "centred design")
     args = parser.parse_args(argv)
     try:
         if not args.T > 0 or args.N < 2:
@@ -73,7 +81,9 @@ def main(argv=None):
             print("optimising one feedforward for both payloads (closed loop, mean) ...",
                   flush=True)
             robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="mean",
-                                     closed_loop=True,
+                                     closed_loop=True, loop=args.loop,
+                                     warm_start=centred.trajectory
+                                     if args.loop == "continuous" else None,
                                      cases=[{"payload.offset": [0.0, 0.0, 0.0]},
                                             {"payload.offset": OFFSET}])
             write_results(robust, out / "robust")

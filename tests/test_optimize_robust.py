@@ -89,6 +89,60 @@ def test_the_closed_loop_replay_agrees_with_the_nlp(closed_loop):
     assert np.abs(traj.applied[0] - traj.applied[1]).max() > 0.1  # the loops really differ
 
 
+def test_a_closed_loop_trajectory_file_keeps_its_loop(closed_loop, tmp_path):
+    """The applied inputs, their times and the loop survive save and load, so that a replay
+    from the file closes the same loop."""
+    from flexarm import Trajectory
+
+    *_, traj = closed_loop
+    back = Trajectory.load(traj.save(tmp_path / "cl.npz"))
+    assert back.closed_loop and back.loop == traj.loop == "sampled"
+    np.testing.assert_allclose(back.applied_t, traj.t[:-1])
+    for a, b in zip(back.applied, traj.applied):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_continuous_closed_loop_replay_agrees_with_the_nlp():
+    """loop="continuous": the law at every collocation point (Hermite reference of the nominal
+    nodes, as trajectory_reference gives it to simulate), its integrals collocated; replayed
+    by CVODES (rtol = atol = 1e-10) with the continuous LQI. At the interval ends the joints
+    agree within 3e-5 rad or m and the tip within 1e-4 m (measured 6e-6 and 3e-5, ten times
+    closer than the sampled loop: no forward Euler), the inputs at the collocation points
+    inside the intervals within 1 % of their peak (measured 0.14 %; the replay's output is
+    interpolated linearly; at an interval's end the NLP's law has that interval's
+    feedforward, the replay's the next one's), every case within 5e-4 of its own target
+    equilibrium (measured 4e-6 and 8e-5)."""
+    base = load_model("spherical_rrp", ONE_MODE)
+    models = [base, base.with_overrides(OFFSET)]
+    ctrls = [paper_lqi(m) for m in models]
+    traj = PTPProblem(models, START, TARGET, T_CL, Objective(effort=1.0, vibration=10.0),
+                      feedback=ctrls, loop="continuous").solve(Collocation(N_CL))
+    assert traj.status == "ok", traj.message
+    assert traj.loop == "continuous" and traj.applied[0].shape == (3 * N_CL, 3)
+    where = traj.applied_t * N_CL / T_CL
+    inside = where - np.floor(where + 1e-9) > 1e-6
+    for i, (m, c) in enumerate(zip(models, ctrls)):
+        rep = replay(m, traj, index=i, feedback=c)
+        assert rep.status == "ok", rep.message
+        g = rep.metrics["grid_error"]
+        assert g["joints"] < 3e-5 and max(g["u"], g["v"]) < 1e-4, g
+        t, tau = np.asarray(rep.t), np.asarray(rep.tau)
+        ours = np.array([np.interp(traj.applied_t[inside], t, tau[:, j]) for j in range(3)]).T
+        peak = np.abs(traj.applied[i]).max()
+        assert np.abs(ours - traj.applied[i][inside]).max() < 1e-2 * peak
+        assert rep.metrics["end_error"] < 5e-4
+
+
+def test_a_continuous_loop_needs_collocation():
+    model = load_model("spherical_rrp", RIGID)
+    problem = PTPProblem(model, START, TARGET, 1.0, feedback=paper_lqi(model),
+                         loop="continuous")
+    with pytest.raises(OptimizationError, match="cannot hold a continuous feedback law"):
+        problem.solve(MultipleShooting(8))
+    with pytest.raises(OptimizationError, match="loop must be"):
+        PTPProblem(model, START, TARGET, 1.0, feedback=paper_lqi(model), loop="digital")
+
+
 def test_the_closed_loop_design_beats_the_open_loop_one_on_the_offset_payload(closed_loop):
     """The same problem without the feedback in the NLP (one open-loop input for both
     payloads), its input then tracked by the same LQI: the closed-loop design's offset case
