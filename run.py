@@ -50,7 +50,11 @@ def main():
         sys.exit("usage: python3 run.py main|test|docs [arguments]")
     ensure_environment(("test", "docs") if job == "docs" else ("test",))
     if job == "test":
-        cmd = [str(PY), "-m", "pytest", *rest]
+        # one pytest worker per core (at most 4), each taking whole files so that a file's
+        # shared fixtures are built once; "-n 0" in the arguments runs them in one process
+        workers = [] if any(a.startswith("-n") for a in rest) else \
+            ["-n", str(min(4, os.cpu_count() or 1)), "--dist", "loadfile"]
+        cmd = [str(PY), "-m", "pytest", *workers, *rest]
     elif job == "docs":
         # warnings are errors; --keep-going reports all of them (each names its file and object)
         cmd = [str(PY), "-m", "sphinx", "-W", "--keep-going", "-b", "html", "docs",

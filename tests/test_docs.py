@@ -351,7 +351,8 @@ def test_result_files_page_documents_every_key():
            "out_tip_position", "metadata"]
     columns = ["case_id", "reused", "recipe_id", "peak_input_theta1_N_m", "peak_input_r_N",
                *SUMMARY_METRICS]
-    trajectory = ["t", "tau", "tau_hold", "q", "qd", "targets", "metadata"]
+    trajectory = ["t", "tau", "tau_hold", "q", "qd", "targets", "applied", "applied_t",
+                  "metadata"]
     for name in npz + columns + trajectory:
         assert any(p.match(name) for p in patterns), f"{name} is not in docs/results.rst"
     assert not any(p.match("no_such_column") for p in patterns)
