@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import FlexarmError
 from .io import dumps_json, ensure_dir, versions, write_text_atomic
-from .optimize import Limits, Objective, Trajectory, optimize_ptp
+from .optimize import WARM_START_OPTIONS, Limits, Objective, Trajectory, optimize_ptp
 from .ptp import build_ptp, design_controller
 from .verify import Tolerance, verify
 
@@ -106,15 +106,18 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     elif isinstance(warm_start, dict):
         # solve the same problem on the model with these overrides first and start from that
         # solution: the paper's offset payload converges so from the centred one,
-        # {"payload.offset": [0, 0, 0]} (21 iterations at N = 100), and not from the default
-        # guess
+        # {"payload.offset": [0, 0, 0]} (5 iterations, 1.9 s at N = 100 with the warm-start
+        # options), and not from the default guess
         warm = optimize_ptp(arm.with_overrides(warm_start), spec["start"], spec["target"], **kw)
     elif warm_start is not None:
         raise FlexarmError("warm_start must be None, a dict of model overrides or a Trajectory, "
                            f"not {type(warm_start).__name__}.")
     feedback = ctrls if closed_loop else None
+    # a continuation keeps its start (WARM_START_OPTIONS: the offset payload from the centred
+    # solution in 5 iterations instead of 500)
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
-                        robust=robust, warm_start=warm, feedback=feedback, loop=loop, **kw)
+                        robust=robust, warm_start=warm, feedback=feedback, loop=loop,
+                        ipopt_options=WARM_START_OPTIONS if warm is not None else None, **kw)
     base = {
         "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,

@@ -769,7 +769,8 @@ class PTPProblem:
             :class:`Collocation` (default ``Collocation(50)``) or :class:`MultipleShooting`.
         guess : Trajectory, optional
             An earlier solution (e.g. on a coarser grid) as the initial guess, interpolated
-            onto this grid; by default a smoothstep from rest to rest.
+            onto this grid; by default a smoothstep from rest to rest. A continuation from a
+            nearby problem's solution usually wants ``ipopt_options=WARM_START_OPTIONS`` too.
         ipopt_options : dict, optional
             Passed to IPOPT through CasADi (e.g. ``{"ipopt.max_iter": 200}``).
         derivatives : {"pointwise", "casadi"}
@@ -1234,6 +1235,15 @@ class _Residuals:
     constraint: ca.MX
     raw: ca.MX  # r(Z), unscaled
 
+
+# IPOPT's options for a continuation from a nearby problem's solution: keep the guess (a small
+# barrier parameter, IPOPT's warm-start initialisation) instead of pushing it back into the
+# interior from mu = 0.1. On the paper's PTP (N = 100) the offset payload from the centred
+# solution: 5 iterations, 1.9 s, instead of 500 (Maximum_Iterations_Exceeded); the
+# two-payload closed-loop design from it: 5 (sampled) or 9 (continuous) instead of a stall.
+# Not for a guess that sits on active bounds: the 8-interval test problem, restarted from its
+# own solution, then does not converge (500 iterations).
+WARM_START_OPTIONS = {"ipopt.mu_init": 1e-6, "ipopt.warm_start_init_point": "yes"}
 
 # Compiling the per-point derivatives of the spherical arm takes about 2 min once (then cached)
 # and makes them about 2x faster than CasADi's VM: worth it from about 100 collocation points.

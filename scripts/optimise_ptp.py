@@ -13,16 +13,14 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
    (-0.0707, -0.0707, 0) m, which the design did not know;
 3. ``offset/``: optimised for the offset payload, started from the centred solution;
 4. with ``--robust``, ``robust/``: one feedforward optimised for both payloads at once in
-   closed loop: each payload transcribed under its own LQI inside the NLP (sampled at the
-   input intervals, following the centred path), the mean of their residual vibrations
+   closed loop, started from the centred design: each payload transcribed under its own LQI
+   inside the NLP (``--loop sampled``, the default: at the input intervals; ``continuous``:
+   at every collocation point), following the centred path, the mean of their vibrations
    minimised, each replayed in the same loop by CVODES; the report compares its residual on
    the offset payload with the centred design's tracked by the LQI there. (Measured at
-   N = 100: the robust design converges in 10 iterations, but its offset case rings 17x more
-   (v) than the centred design tracked by the continuous LQI: the LQI sampled at T / N =
-   15 ms inside the NLP is a weaker loop than the continuous one the tracking row uses.
-   ``--loop continuous`` puts the continuous LQI inside the NLP, started from the centred
-   design: 10 iterations, 13 s, and the offset case still rings 3-6x more than the centred
-   design tracked there.)
+   N = 100: 5 iterations sampled, 9 continuous; the offset case still rings 2.6-4x (sampled)
+   and 1.7-3x (continuous) more than the centred design tracked by the continuous LQI: the
+   robust objective prices the vibration during the move, not what is left after T.)
 
 ``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
 both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.
@@ -56,8 +54,7 @@ def main(argv=None):
                         help="also optimise one feedforward for both payloads in closed loop")
     parser.add_argument("--loop", choices=("sampled", "continuous"), default="sampled",
                         help="how the LQI acts inside the robust NLP: at the input intervals "
-                             "(default) or at every collocation point, started from the "
-                             "centred design")
+                             "(default) or at every collocation point")
     args = parser.parse_args(argv)
     try:
         if not args.T > 0 or args.N < 2:
@@ -82,8 +79,7 @@ def main(argv=None):
                   flush=True)
             robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="mean",
                                      closed_loop=True, loop=args.loop,
-                                     warm_start=centred.trajectory
-                                     if args.loop == "continuous" else None,
+                                     warm_start=centred.trajectory,
                                      cases=[{"payload.offset": [0.0, 0.0, 0.0]},
                                             {"payload.offset": OFFSET}])
             write_results(robust, out / "robust")

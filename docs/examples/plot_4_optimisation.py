@@ -112,12 +112,15 @@ ax.legend()
 # controller), so each case is transcribed in closed loop; :class:`flexarm.Collocation` is
 # the method (:class:`flexarm.MultipleShooting` is the other). The problem refuses a
 # sampling that is unstable on the linearisation, which is why this design uses N = 100
-# (15-ms samples) where the nominal one above used 60. The replay closes the same loop.
+# (15-ms samples) where the nominal one above used 60; it starts from that nominal design
+# (interpolated onto the finer grid), as a closed-loop design should. The replay closes
+# the same loop.
 offset = arm.with_overrides({"payload.offset": [-0.0707, -0.0707, 0.0]})
 lqi_offset = flexarm.lqi(offset, task["target"], task["Q"], task["R"], rigid=True)
 problem = flexarm.PTPProblem([arm, offset], task["start"], task["target"], T,
                              feedback=[lqi, lqi_offset])
-robust = problem.solve(flexarm.Collocation(100))
+robust = problem.solve(flexarm.Collocation(100), guess=traj,
+                       ipopt_options=flexarm.optimize.WARM_START_OPTIONS)
 print(f"IPOPT: {robust.status} ({robust.message}), {robust.iterations} iterations, "
       f"{robust.solve_s:.1f} s")
 for i, (model, ctrl) in enumerate(zip([arm, offset], [lqi, lqi_offset])):
