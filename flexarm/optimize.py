@@ -281,8 +281,6 @@ class _Grid:
     # controller's) integrated by the same scheme
 
 
-
-
 class Transcription:
     """How a :class:`PTPProblem` becomes a nonlinear program: ``N`` intervals of
     piecewise-constant input, the dynamics of each model imposed by :meth:`transcribe`.
@@ -544,10 +542,17 @@ class Trajectory:
         return self.tau[k]
 
 
+def _law_points(N, fractions):
+    """The interval k and the fraction s of it of each point where a continuous law acts."""
+    return np.repeat(np.arange(N), len(fractions)), np.tile(fractions, N)
+
+
 def _hermite(X, n, k, s, h):
     """The cubic Hermite interpolation of the node states X (2n x N+1: positions and rates)
     at fraction s of interval k (arrays of the points): positions and their derivative,
-    2n x len(k), as :func:`flexarm.trajectory_reference` interpolates."""
+    2n x len(k), as :func:`flexarm.trajectory_reference` interpolates. (Its Hermite basis
+    form; the reference's coefficient form gives the same cubic, but IPOPT's path on the
+    continuous closed-loop test problem is sensitive to that rounding.)"""
     k = np.asarray(k).tolist()
     k1 = (np.asarray(k) + 1).tolist()
     s = ca.DM(np.asarray(s, float)).T
@@ -915,9 +920,8 @@ class PTPProblem:
         if free_T:
             J = J + objective.time * Tv
         opti.minimize(J)
-        traj = self._run(opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress,
+        return self._run(opti, cases, U, hold, Tv, J, heavy, N, ipopt_options, progress,
                          verbose, free_T, fractions)
-        return traj
 
     def _close_loop(self, opti, law, nc, grid, Ui, ref, ff, h, N, xc0, fractions):
         """Make the input Ui of one model's grid the law following the reference node states
@@ -947,8 +951,7 @@ class PTPProblem:
                 opti.subject_to((Xc[:, 1:] - Xc[:, :N] - h * xcd) / 1e-2 == 0)
             return Xc
         d = len(fractions)  # continuous: the law at every collocation point
-        k = np.repeat(np.arange(N), d)
-        s = np.tile(fractions, N)
+        k, s = _law_points(N, fractions)
         r = _hermite(ref, n, k, s, h)
         if nc:
             Xcpv = opti.variable(nc, N * d)
@@ -1029,7 +1032,7 @@ class PTPProblem:
         applied_t = np.zeros(0)
         if self.closed_loop:
             applied_t = nodes[:-1] if fractions is None else \
-                (np.repeat(np.arange(N), len(fractions)) + np.tile(fractions, N)) * Tval / N
+                np.add(*_law_points(N, fractions)) * Tval / N
         qs, qds, applied = [], [], []
         for m, X, *_, Ui in cases:
             Xv = np.array(getter(X))
