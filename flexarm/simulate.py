@@ -532,6 +532,7 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
             message = (f"the {loop.integrator.upper()} integration failed after t = {a:.6g} s: "
                        f"{_solver_message(exc)}")
             break
+        raise_if_interrupted()  # a Ctrl-C that CasADi swallowed and recovered from
         _accumulate(stats, F.stats())
         chunk = np.array(res["xf"]).T
         bad = _first_outside(chunk, stroke)  # every point, the chunk's unrecorded end too
@@ -653,6 +654,7 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
             message = (f"the CVODES integration failed after t = {t_ev:.6g} s: "
                        f"{_solver_message(exc)}")
             break
+        raise_if_interrupted()  # a Ctrl-C that CasADi swallowed and recovered from
         _accumulate(stats, F.stats())
         if _outside(nxt, stroke):
             t_cross, last = _locate_crossing(dae, "cvodes", opts, x_state, t_ev, span, stroke,
@@ -880,6 +882,7 @@ def _locate_crossing(dae, integrator, opts, start, t0, span, stroke, post, p=Non
         except RuntimeError:  # Ctrl-C swallowed by CVODES is an interrupt, not a failure
             raise_if_interrupted()
             raise
+        raise_if_interrupted()
         if _outside(x, stroke):
             hi = mid
         else:

@@ -364,6 +364,28 @@ def test_ctrl_c_inside_cvodes_is_an_interrupt_not_an_integrator_failure():
             pytest.fail(f"not interrupted: {res.status} {res.message}")
 
 
+def test_a_ctrl_c_that_casadi_swallowed_and_recovered_from_is_still_an_interrupt():
+    """CVODES retries a step whose right-hand side failed (recoverably) on a KeyboardInterrupt
+    and may then succeed: before, that run returned "ok" and the Ctrl-C was lost (CI saw it
+    once in 372 tests; 1 of 12 random delays reproduced it here). Here the swallow is made
+    deterministic: the SIGINT is received and its KeyboardInterrupt discarded, as CasADi
+    does, before an integration that succeeds."""
+    from flexarm.interrupts import recording
+    from flexarm.ptp import build_ptp
+    from flexarm.simulate import simulate
+
+    arm, ctrl, task = build_ptp()
+    with pytest.raises(KeyboardInterrupt):
+        with recording():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+            except KeyboardInterrupt:
+                pass  # what CasADi's callback does with it
+            res = simulate(arm, task["start"], 0.02, 0.01, controller=ctrl)
+            pytest.fail(f"not interrupted: {res.status} {res.message}")
+
+
 def test_recording_chains_to_the_previous_handler_and_restores_it():
     from flexarm.interrupts import interrupted, recording
 
