@@ -321,6 +321,10 @@ def cmd_optimize(args):
             raise FlexarmError(f"--T must be a positive number of seconds, got {args.T}.")
     if args.N < 2:
         raise FlexarmError(f"--N must be at least 2 intervals, got {args.N}.")
+    if args.loop not in (None, "sampled", "continuous"):
+        raise FlexarmError(f"--loop takes 'sampled' or 'continuous', got {args.loop!r}.")
+    if args.loop is not None and not args.closed_loop:
+        raise FlexarmError("--loop sets where the LQI acts inside the NLP: it needs --closed-loop.")
     n_models = max(1, len(offsets)) + (1 if args.warm_start else 0)
     if args.N * n_models > MAX_INTERVALS:
         raise FlexarmError(
@@ -352,7 +356,7 @@ def cmd_optimize(args):
         result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,
                                  objective=objective, limits=limits, cases=cases,
                                  robust=args.robust, hold=args.hold,
-                                 closed_loop=args.closed_loop,
+                                 closed_loop=args.closed_loop, loop=args.loop or "sampled",
                                  warm_start=_warm_start(args.warm_start),
                                  progress=not args.json, out=out)
         files = write_results(result, out)
@@ -363,6 +367,7 @@ def cmd_optimize(args):
     if args.json:
         _print_json({k: s.get(k) for k in keys} | {"cases": s.get("case_results", []),
                                                    "closed_loop": args.closed_loop,
+                                                   "loop": s.get("loop"),
                                                    "out": str(out), "files": files})
     else:
         print(f"{s['model']}: {s['status']} ({s['message']}); IPOPT {s['nlp_iterations']} "
@@ -555,6 +560,10 @@ def build_parser():
     p.add_argument("--closed-loop", action="store_true",
                    help="put the controller file's LQI (designed on each payload) inside the "
                         "NLP: each offset transcribed in closed loop, replayed so")
+    p.add_argument("--loop", default=None, metavar="{sampled,continuous}",
+                   help="with --closed-loop, where the LQI acts inside the NLP: at the input "
+                        "intervals, held (sampled, the default) or at every collocation point "
+                        "(continuous)")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
                    help="input bounds, one per joint, N m or N (default: the model file's "
                         "joints.tau_max, else 3x the static load plus the input for the "

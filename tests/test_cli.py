@@ -120,13 +120,13 @@ def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path)
     0.6-s move and 0.2-s hold keep it to a minute): today's keys plus one ``cases`` entry per
     payload with its own replay's residual; the summary records the closed loop."""
     out = run("optimize", *SMALL, "--T", "0.6", "--N", "36", "--hold", "0.2", "--offset", "0",
-              "0", "0", "--offset", "0", "-0.05", "0", "--closed-loop", "--out", str(tmp_path),
-              "--json")
+              "0", "0", "--offset", "0", "-0.05", "0", "--closed-loop", "--loop", "sampled",
+              "--out", str(tmp_path), "--json")
     assert "Traceback" not in out.stderr
     data = json.loads(out.stdout)
     for key in ("status", "T", "solve_s", "nlp_iterations", "residual_tip", "lqi_residual_tip"):
         assert key in data, key
-    assert data["closed_loop"] and len(data["cases"]) == 2
+    assert data["closed_loop"] and data["loop"] == "sampled" and len(data["cases"]) == 2
     assert [c["overrides"]["payload.offset"] for c in data["cases"]] == [[0, 0, 0], [0, -0.05, 0]]
     assert all(set(c["residual_tip"]) == {"u", "v", "phi"} for c in data["cases"])
     assert json.loads((tmp_path / "summary.json").read_text())["closed_loop"] is True
@@ -144,6 +144,8 @@ def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path)
     (("--offset", "0", "0", "0", "--offset", "0", "-0.05", "0", "--closed-loop", "--N", "10"),
      "unstable on the linearisation"),
     (("--set", "link3.length=-1"), "'link3.length' must be a positive number"),
+    (("--loop", "continuous"), "it needs --closed-loop"),
+    (("--loop", "digital"), "--loop takes 'sampled' or 'continuous'"),
 ])
 def test_cli_optimize_bad_input(args, needle, tmp_path):
     out = run("optimize", *args, "--out", str(tmp_path))
