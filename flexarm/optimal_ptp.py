@@ -55,7 +55,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
                     progress=False, out=None, run_id=None, closed_loop=False,
-                    loop="sampled"):
+                    loop="sampled", end_rest="nominal"):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
@@ -75,7 +75,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     design, :class:`~flexarm.PTPProblem`'s ``feedback``): every case is transcribed under its
     own LQI (``loop``: ``"sampled"`` at the input intervals, or ``"continuous"`` at every
     collocation point, as :class:`~flexarm.PTPProblem` says) following the nominal case's path
-    with the optimised input as feedforward, and every replay closes the same loop.
+    with the optimised input as feedforward, and every replay closes the same loop;
+    ``end_rest`` is :class:`~flexarm.PTPProblem`'s (``"held"``: every case's controller holds
+    it at T).
 
     With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
     ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
@@ -117,6 +119,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     # solution in 5 iterations instead of 500)
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
                         robust=robust, warm_start=warm, feedback=feedback, loop=loop,
+                        end_rest=end_rest,
                         ipopt_options=WARM_START_OPTIONS if warm is not None else None, **kw)
     base = {
         "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
@@ -127,6 +130,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         "model": arm.name, "controller_file": spec["path"], "overrides": arm.overrides,
         "cases": cases or [], "robust": robust if cases else None,
         "closed_loop": bool(closed_loop), "loop": loop if closed_loop else None,
+        "end_rest": end_rest if closed_loop else None,
         "objective": dict({k: v for k, v in asdict(objective).items() if k != "terms"},
                           terms=[t.name for t in objective.terms]),
         "limits": asdict(limits),

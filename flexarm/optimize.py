@@ -675,10 +675,17 @@ class PTPProblem:
         squared difference between the law's output at T and their holding input (in units
         of the input bounds). Without feedback one open-loop input serves all models: the
         first ends at rest, the others pay ``objective.terminal`` times their energy left.
-    end_rest : {"nominal", "all"}
-        ``"all"``: in a closed-loop design every model must end at rest, held (hard
-        constraints; IPOPT crawls on them: the integrator of each loop must be at its
-        steady state at T, which only the plants' differences can steer).
+    end_rest : {"nominal", "held", "all"}
+        What a closed-loop design asks of the models after the first at T. ``"nominal"``:
+        they pay for what is left to settle, as above. ``"held"``: each controller's output
+        at T is exactly its model's holding input (hard), so the loop does not move the
+        joints after T, and each pays ``objective.terminal`` times its energy left; on the
+        paper's two payloads (N = 100, sampled loop, ``Objective(terminal=1e4,
+        twist_length=1.0)``, from the nominal design) the offset case then rings 9x (u),
+        11x (v) and 1.6x (phi) less than the nominal design tracked by the LQI.
+        ``"all"``: every model must end at rest, held (hard constraints; IPOPT crawls on
+        them: the integrator of each loop must be at its steady state at T, which only the
+        plants' differences can steer).
     loop : {"sampled", "continuous"}
         How the feedback acts inside the NLP. ``"sampled"``: the law at the interval starts,
         held over the interval, its states by forward Euler, as ``controller.sampled(T / N)``
@@ -712,8 +719,12 @@ class PTPProblem:
         if robust not in ("mean", "worst"):
             raise OptimizationError(f"robust must be 'mean' or 'worst', not {robust!r}.")
         self.robust = robust
-        if end_rest not in ("nominal", "all"):
-            raise OptimizationError(f"end_rest must be 'nominal' or 'all', not {end_rest!r}.")
+        if end_rest not in ("nominal", "held", "all"):
+            raise OptimizationError(f"end_rest must be 'nominal', 'held' or 'all', not "
+                                    f"{end_rest!r}.")
+        if end_rest != "nominal" and feedback is None:
+            raise OptimizationError(f"end_rest={end_rest!r} is for a closed-loop design: give "
+                                    f"the feedback that holds each model at T.")
         self.end_rest = end_rest
         if loop not in ("continuous", "sampled"):
             raise OptimizationError(f"loop must be 'continuous' or 'sampled', not {loop!r}.")
@@ -869,6 +880,9 @@ class PTPProblem:
                 if i == 0 or self.end_rest == "all":  # at rest, its controller holding it
                     opti.subject_to(X[:, -1] == np.concatenate([qT, np.zeros(n)]))
                     opti.subject_to(held == 0)
+                elif self.end_rest == "held":  # its controller holds it at T; it rings on
+                    opti.subject_to(held == 0)
+                    vib = vib + objective.terminal * _energy_left(m, X[:, -1], qT)
                 else:  # the loop settles it after T: it pays for what is left to settle
                     vib = vib + objective.terminal * (_energy_left(m, X[:, -1], qT)
                                                       + ca.sumsqr(held))
@@ -1050,7 +1064,8 @@ class PTPProblem:
                    or k.startswith(("t_wall_nlp", "n_call_nlp"))},
             models=[m.name for m in self.models], targets=[c[3] for c in cases],
             closed_loop=self.closed_loop, applied=applied if self.closed_loop else [],
-            applied_t=applied_t, loop=self.loop if self.closed_loop else "")
+            applied_t=applied_t, loop=self.loop if self.closed_loop else "",
+            metadata={"end_rest": self.end_rest} if self.closed_loop else {})
 
 
 def _method(transcription, N):
@@ -1067,7 +1082,8 @@ def _method(transcription, N):
 def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
                  transcription="collocation", cases=None, models=None, robust="mean",
                  ipopt_options=None, derivatives="pointwise", warm_start=None, progress=False,
-                 verbose=False, constraints=None, feedback=None, loop="sampled"):
+                 verbose=False, constraints=None, feedback=None, loop="sampled",
+                 end_rest="nominal"):
     """Optimise the joint inputs of a manoeuvre on the full flexible model: a thin wrapper of
     :class:`PTPProblem` and :meth:`PTPProblem.solve`.
 
@@ -1101,6 +1117,8 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         A closed-loop design (see :class:`PTPProblem`).
     loop : {"sampled", "continuous"}
         How the feedback acts inside the NLP (see :class:`PTPProblem`).
+    end_rest : {"nominal", "held", "all"}
+        What a closed-loop design asks of the further models at T (see :class:`PTPProblem`).
 
     Returns
     -------
@@ -1112,7 +1130,7 @@ def optimize_ptp(model, start, target, T=1.5, N=50, objective=None, limits=None,
         models = [model.with_overrides(c) for c in cases]
     models = list(models) if models else [model]
     problem = PTPProblem(models, start, target, "free" if T is None else T, objective, limits,
-                         constraints, robust, feedback, loop=loop)
+                         constraints, robust, feedback, end_rest=end_rest, loop=loop)
     return problem.solve(_method(transcription, N), guess=warm_start,
                          ipopt_options=ipopt_options, derivatives=derivatives, progress=progress,
                          verbose=verbose)

@@ -15,12 +15,14 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
 4. with ``--robust``, ``robust/``: one feedforward optimised for both payloads at once in
    closed loop, started from the centred design: each payload transcribed under its own LQI
    inside the NLP (``--loop sampled``, the default: at the input intervals; ``continuous``:
-   at every collocation point), following the centred path, the mean of their vibrations
-   minimised, each replayed in the same loop by CVODES; the report compares its residual on
+   at every collocation point), following the centred path, each LQI holding its payload at
+   T (``end_rest="held"``), the mean of their vibrations and 1e4 times the offset case's
+   energy left at T minimised (twist weighted as 1 mrad = 1 mm, as the residual is
+   reported), each replayed in the same loop by CVODES; the report compares its residual on
    the offset payload with the centred design's tracked by the LQI there. (Measured at
-   N = 100: 5 iterations sampled, 9 continuous; the offset case still rings 2.6-4x (sampled)
-   and 1.7-3x (continuous) more than the centred design tracked by the continuous LQI: the
-   robust objective prices the vibration during the move, not what is left after T.)
+   N = 100, sampled loop: 19 iterations; the offset case rings 9x (u), 11x (v) and 1.6x
+   (phi) less than the centred design tracked by the LQI. Without the hold at T it rang
+   2.6-4x more: the integrators then still moved the joints after T.)
 
 ``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
 both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.
@@ -33,6 +35,7 @@ from pathlib import Path
 from flexarm import FlexarmError
 from flexarm.io import ensure_dir, versions, write_text_atomic
 from flexarm.optimal_ptp import comparison_table, run_optimal_ptp, write_results
+from flexarm.optimize import Objective
 from flexarm.ptp import build_ptp
 from flexarm.verify import lqi_step, track
 
@@ -78,7 +81,8 @@ def main(argv=None):
             print("optimising one feedforward for both payloads (closed loop, mean) ...",
                   flush=True)
             robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="mean",
-                                     closed_loop=True, loop=args.loop,
+                                     closed_loop=True, loop=args.loop, end_rest="held",
+                                     objective=Objective(terminal=1e4, twist_length=1.0),
                                      warm_start=centred.trajectory,
                                      cases=[{"payload.offset": [0.0, 0.0, 0.0]},
                                             {"payload.offset": OFFSET}])

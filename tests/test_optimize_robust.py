@@ -97,6 +97,7 @@ def test_a_closed_loop_trajectory_file_keeps_its_loop(closed_loop, tmp_path):
     *_, traj = closed_loop
     back = Trajectory.load(traj.save(tmp_path / "cl.npz"))
     assert back.closed_loop and back.loop == traj.loop == "sampled"
+    assert back.metadata["end_rest"] == "nominal"
     np.testing.assert_allclose(back.applied_t, traj.t[:-1])
     for a, b in zip(back.applied, traj.applied):
         np.testing.assert_array_equal(a, b)
@@ -244,6 +245,7 @@ def test_bad_problems_are_one_sentence():
     for kw, match in ((dict(horizon="soon"), "positive number of seconds or 'free'"),
                       (dict(horizon="free"), "time weight"),
                       (dict(end_rest="some"), "end_rest"),
+                      (dict(end_rest="held"), "for a closed-loop design"),
                       (dict(feedback=[None]), "flexarm controllers"),
                       (dict(feedback=[None, None]), "one controller or one per model"),
                       (dict(target={"q": TARGET, "rate": 1}), "takes 'q'")):
