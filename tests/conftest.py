@@ -1,9 +1,19 @@
 """Shared fixtures. The suite is self-contained: it never reads ../shared."""
 
+import signal
+
 import numpy as np
 import pytest
 
 from flexarm import load_model
+
+
+def pytest_configure(config):
+    """A suite started in the background of a script (``cmd &``) inherits an ignored SIGINT,
+    and so would every command it starts: the Ctrl-C tests would then fail (8 of them did).
+    Give this process, and through it its workers and subprocesses, the default Ctrl-C."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
