@@ -55,7 +55,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
                     objective=None, limits=None, cases=None, robust="mean",
                     transcription="collocation", tolerance=None, hold=1.0, warm_start=None,
                     progress=False, out=None, run_id=None, closed_loop=False,
-                    loop="sampled", end_rest="nominal"):
+                    loop="sampled", end_rest="nominal", ipopt_options=None):
     """Optimise the PTP manoeuvre of a controller file on the full flexible model and verify it.
 
     The manoeuvre (start, target) and the LQI (its weights) come from the controller file;
@@ -77,7 +77,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     collocation point, as :class:`~flexarm.PTPProblem` says) following the nominal case's path
     with the optimised input as feedforward, and every replay closes the same loop;
     ``end_rest`` is :class:`~flexarm.PTPProblem`'s (``"held"``: every case's controller holds
-    it at T).
+    it at T). ``ipopt_options`` (e.g. ``{"ipopt.max_iter": 100}``) go over the defaults,
+    which are :data:`~flexarm.optimize.WARM_START_OPTIONS` when the solve starts from an
+    earlier solution.
 
     With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
     ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
@@ -120,7 +122,8 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     traj = optimize_ptp(arm, spec["start"], spec["target"], models=models if cases else None,
                         robust=robust, warm_start=warm, feedback=feedback, loop=loop,
                         end_rest=end_rest,
-                        ipopt_options=WARM_START_OPTIONS if warm is not None else None, **kw)
+                        ipopt_options=dict(WARM_START_OPTIONS if warm is not None else {},
+                                           **(ipopt_options or {})) or None, **kw)
     base = {
         "run_id": run_id or uuid.uuid4().hex[:12], "nlp_status": traj.status,
         "nlp_message": traj.message, "T": traj.T, "N": N, "solve_s": traj.solve_s,

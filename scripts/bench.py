@@ -314,7 +314,9 @@ def bench_optimize_robust():
     designs over 2 and 5 payloads, and the minimum-time move with a bound on its residual
     (each one run: minutes each)."""
     from flexarm.optimal_ptp import run_optimal_ptp
-    from flexarm.optimize import Limits, Objective
+    from flexarm.optimize import Objective
+    from flexarm.ptp import build_ptp
+    from flexarm.verify import track, verify
 
     say("optimize beyond one nominal payload (paper PTP, N = 100, T = 1.5 s; one run each)")
     off = run_optimal_ptp(T=1.5, N=100, overrides={"payload.offset": list(OFFSETS[1])})
@@ -323,9 +325,18 @@ def bench_optimize_robust():
     row("offset payload, continuation in the offset (IPOPT)", s["solve_s"], "s",
         f"{s['nlp_iterations']} iterations, {s['status']}: {s['nlp_message'][:40]}",
         key="optimize_offset_default_s")
+    centred = run_optimal_ptp(T=1.5, N=100)
+    arm_off, ctrl_off, _ = build_ptp(overrides={"payload.offset": list(OFFSETS[1])})
+    tracked = track(arm_off, ctrl_off, centred.trajectory, own_equilibria=True)
     for k in (2, 5):
+        # as scripts/optimise_ptp.py --robust: from the centred design, each LQI holding its
+        # payload at T; 5 payloads stall (measured: 44-50 iterations without progress), so
+        # they are capped at 100 iterations
         r = run_optimal_ptp(T=1.5, N=100, cases=[{"payload.offset": list(o)} for o in OFFSETS[:k]],
-                            robust="mean", closed_loop=True)
+                            robust="mean", closed_loop=True, end_rest="held",
+                            objective=Objective(terminal=1e4, twist_length=1.0),
+                            warm_start=centred.trajectory,
+                            ipopt_options={"ipopt.max_iter": 100} if k > 2 else None)
         s = r.summary
         worst = max(c["residual_tip"]["v"] for c in s.get("case_results", [])) \
             if s.get("case_results") else float("nan")
@@ -334,16 +345,27 @@ def bench_optimize_robust():
             key=f"optimize_robust{k}_s")
         row(f"  worst replay residual v over the {k} payloads", worst, "m",
             key=f"optimize_robust{k}_residual_v_m")
-    fast = run_optimal_ptp(T=None, N=100, objective=Objective(time=1.0),
-                           limits=Limits(residual_energy=1e-6))
-    s = fast.summary
-    row("minimum-time move, residual energy <= 1e-6 J (IPOPT)", s["solve_s"], "s",
-        f"T* = {s['T']:.4g} s, {s['nlp_iterations']} iterations, {s['status']}",
-        key="optimize_min_time_s")
-    row("  its horizon T*", s["T"], "s", key="optimize_min_time_T_s")
-    if "residual_tip" in s:
-        row("  its replay residual v", s["residual_tip"]["v"], "m",
-            key="optimize_min_time_residual_v_m")
+        if k == 2 and r.verifications:
+            ours = r.verifications[1].replay.metrics["residual_tip"]
+            theirs = tracked.metrics["residual_tip"]
+            for f in ("u", "v", "phi"):
+                row(f"  offset case: centred design tracked by the LQI / robust, {f}",
+                    theirs[f] / ours[f], "x", "above 1: the robust design rings less",
+                    key=f"optimize_robust2_gain_{f}")
+    # the chain of scripts/minimum_time_ptp.py (fixed T, free T at N = 50, free T at N = 100)
+    from minimum_time_ptp import minimum_time_design
+
+    arm, ctrl, spec = build_ptp()
+    solves, _ = minimum_time_design(arm, spec, 100, 1e-4, progress=False)
+    fast = solves[-1][1]
+    check = verify(arm, fast, ctrl)
+    row("minimum-time move, residual energy <= 1e-4 J (IPOPT, 3 solves)",
+        sum(t.solve_s for _, t, _ in solves), "s",
+        f"T* = {fast.T:.5g} s, " + " + ".join(str(t.iterations) for _, t, _ in solves)
+        + f" iterations, {check.status}", key="optimize_min_time_s")
+    row("  its horizon T*", fast.T, "s", key="optimize_min_time_T_s")
+    row("  its replay residual v", check.replay.metrics["residual_tip"]["v"], "m",
+        key="optimize_min_time_residual_v_m")
 
 
 def main(argv=None):
@@ -357,7 +379,7 @@ def main(argv=None):
     parser.add_argument("--robust", action="store_true",
                         help="also the optimisation rows beyond one payload (offset payload by "
                              "continuation, closed-loop robust 2 and 5 payloads, minimum "
-                             "time): about 10 min")
+                             "time): about 15 min")
     parser.add_argument("--compile-jacobian", action="store_true",
                         help="also time the cold compilation of the exact Jacobian, and the "
                              "exact Jacobian of every mode count (minutes)")
