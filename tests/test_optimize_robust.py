@@ -256,3 +256,16 @@ def test_bad_problems_are_one_sentence():
     with pytest.raises(OptimizationError, match="at rest"):
         PTPProblem(model, START, {"q": TARGET, "qd": [1, 0, 0]}, 1.0,
                    feedback=paper_lqi(model))
+
+
+def test_run_optimal_ptp_passes_the_callers_ipopt_options():
+    """IPOPT's iteration cap reaches the solver: capped at 1 and at 3 iterations, the small
+    arm (which needs hundreds from the default guess on this coarse grid) stops there, and
+    the result is not "ok"."""
+    from flexarm.optimal_ptp import run_optimal_ptp
+
+    kw = dict(overrides={**ONE_MODE}, T=1.0, N=6, limits=Limits(tau=(60.0, 60.0, 80.0)),
+              objective=Objective(effort=1.0, vibration=0.0))
+    for cap in (1, 3):
+        capped = run_optimal_ptp(ipopt_options={"ipopt.max_iter": cap}, **kw)
+        assert capped.summary["nlp_iterations"] == cap and capped.summary["status"] != "ok"
