@@ -77,9 +77,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     collocation point, as :class:`~flexarm.PTPProblem` says) following the nominal case's path
     with the optimised input as feedforward, and every replay closes the same loop;
     ``end_rest`` is :class:`~flexarm.PTPProblem`'s (``"held"``: every case's controller holds
-    it at T). ``ipopt_options`` (e.g. ``{"ipopt.max_iter": 100}``) go over the defaults,
-    which are :data:`~flexarm.optimize.WARM_START_OPTIONS` when the solve starts from an
-    earlier solution.
+    it at T). ``ipopt_options`` (e.g. ``{"ipopt.max_iter": 100}``) go over the defaults of
+    the design's solve, which are :data:`~flexarm.optimize.WARM_START_OPTIONS` when it
+    starts from an earlier solution (a continuation's first solve keeps IPOPT's defaults).
 
     With ``out`` (a folder) the solve is written there as soon as IPOPT ends (status
     ``"replay_pending"``), before the replay; :func:`write_results` then replaces it with
@@ -93,6 +93,12 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         ``summary["status"]`` is ``"ok"`` only when IPOPT converged and every replay agrees
         with the NLP within ``tolerance``.
     """
+    if end_rest not in ("nominal", "held", "all") or loop not in ("sampled", "continuous"):
+        raise FlexarmError(f"end_rest takes 'nominal', 'held' or 'all' and loop 'sampled' or "
+                           f"'continuous', got {end_rest!r} and {loop!r}.")
+    if end_rest != "nominal" and not closed_loop:
+        raise FlexarmError(f"end_rest={end_rest!r} is for a closed-loop design: it needs "
+                           f"closed_loop=True.")
     arm, ctrl, spec = build_ptp(model, controller, overrides)
     models = [arm.with_overrides(c) for c in cases] if cases else [arm]
     ctrls = [design_controller(m, spec) for m in models] if cases else [ctrl]

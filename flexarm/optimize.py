@@ -34,7 +34,7 @@ from .outputs import tip_indices
 
 __all__ = ["Collocation", "MultipleShooting", "Transcription", "Limits", "Objective",
            "PathConstraint", "PTPProblem", "Quantities", "Term", "optimize_ptp", "Trajectory",
-           "OptimizationError"]
+           "OptimizationError", "WARM_START_OPTIONS"]
 
 
 @dataclass
@@ -678,9 +678,9 @@ class PTPProblem:
     end_rest : {"nominal", "held", "all"}
         What a closed-loop design asks of the models after the first at T. ``"nominal"``:
         they pay for what is left to settle, as above. ``"held"``: each controller's output
-        at T is exactly its model's holding input (hard), so the loop does not move the
-        joints after T, and each pays ``objective.terminal`` times its energy left; on the
-        paper's two payloads (N = 100, sampled loop, ``Objective(terminal=1e4,
+        at T is exactly its model's holding input (hard; its integrator has no static error
+        left to wind out after T), and each pays ``objective.terminal`` times its energy
+        left; on the paper's two payloads (N = 100, sampled loop, ``Objective(terminal=1e4,
         twist_length=1.0)``, from the nominal design) the offset case then rings 9x (u),
         11x (v) and 1.6x (phi) less than the nominal design tracked by the LQI.
         ``"all"``: every model must end at rest, held (hard constraints; IPOPT crawls on
@@ -1257,13 +1257,13 @@ class _Residuals:
     raw: ca.MX  # r(Z), unscaled
 
 
-# IPOPT's options for a continuation from a nearby problem's solution: keep the guess (a small
-# barrier parameter, IPOPT's warm-start initialisation) instead of pushing it back into the
-# interior from mu = 0.1. On the paper's PTP (N = 100) the offset payload from the centred
-# solution: 5 iterations, 1.9 s, instead of 500 (Maximum_Iterations_Exceeded); the
-# two-payload closed-loop design from it: 5 (sampled) or 9 (continuous) instead of a stall.
-# Not for a guess that sits on active bounds: the 8-interval test problem, restarted from its
-# own solution, then does not converge (500 iterations).
+#: IPOPT's options for a continuation from a nearby problem's solution: keep the guess (a
+#: small barrier parameter, IPOPT's warm-start initialisation) instead of pushing it back into
+#: the interior from mu = 0.1. On the paper's PTP (N = 100) the offset payload from the centred
+#: solution: 5 iterations, 1.9 s, instead of 500 (Maximum_Iterations_Exceeded); the
+#: two-payload closed-loop design from it: 5 (sampled) or 9 (continuous) instead of a stall.
+#: Not for a guess that sits on active bounds: the 8-interval test problem, restarted from its
+#: own solution, then does not converge (500 iterations).
 WARM_START_OPTIONS = {"ipopt.mu_init": 1e-6, "ipopt.warm_start_init_point": "yes"}
 
 # Compiling the per-point derivatives of the spherical arm takes about 2 min once (then cached)

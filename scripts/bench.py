@@ -315,7 +315,6 @@ def bench_optimize_robust():
     (each one run: minutes each)."""
     from flexarm.optimal_ptp import run_optimal_ptp
     from flexarm.optimize import Objective
-    from flexarm.ptp import build_ptp
     from flexarm.verify import track, verify
 
     say("optimize beyond one nominal payload (paper PTP, N = 100, T = 1.5 s; one run each)")
@@ -341,7 +340,8 @@ def bench_optimize_robust():
         worst = max(c["residual_tip"]["v"] for c in s.get("case_results", [])) \
             if s.get("case_results") else float("nan")
         row(f"closed-loop robust design, {k} payloads (IPOPT)", s["solve_s"], "s",
-            f"{s['nlp_iterations']} iterations, {s['status']}; target {60 if k == 2 else 180} s",
+            f"{s['nlp_iterations']} iterations, {s['status']}; target {60 if k == 2 else 180} s"
+            + ("" if k == 2 else " (capped at 100 iterations)"),
             key=f"optimize_robust{k}_s")
         row(f"  worst replay residual v over the {k} payloads", worst, "m",
             key=f"optimize_robust{k}_residual_v_m")

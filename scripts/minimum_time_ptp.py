@@ -17,7 +17,7 @@ Three solves, each started from the one before:
 
 The design is then replayed by CVODES (``flexarm.verify.verify``) and compared with the LQI
 step of equal duration. Measured at N = 100, 1e-4 J (Radau degree 3): this chain took
-10 + 65 + 114 iterations (about 2 min) to T* = 0.53442 s, verified. Every shorter chain tried
+10 + 65 + 114 iterations (about 90 s) to T* = 0.53442 s, verified. Every shorter chain tried
 went to free T at N = 100 in one step, and none of them stood:
 
 - from a fixed-T solution (T = 1.5 s at N = 100 or 50; T = 0.6 s at N = 50, or at N = 100
@@ -106,7 +106,7 @@ def main(argv=None):
         print(f"minimum_time_ptp: error: {exc}", file=sys.stderr)
         return 2
     start, target = spec["start"], spec["target"]
-    bounds = limits.resolved(model, start, target, T_WARM)
+    bounds = limits.resolved(model, start, target)  # as the free-T solves resolve them
     tau_max, rate_max = np.asarray(bounds.tau), np.asarray(bounds.rate)
     rows = [f"| {name} | {N} | {t.status} ({t.message}) | {t.iterations} | {t.solve_s:.1f} "
             f"| {t.T:.5g} |" for name, t, N in solves]

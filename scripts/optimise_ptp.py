@@ -16,13 +16,14 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
    closed loop, started from the centred design: each payload transcribed under its own LQI
    inside the NLP (``--loop sampled``, the default: at the input intervals; ``continuous``:
    at every collocation point), following the centred path, each LQI holding its payload at
-   T (``end_rest="held"``), the mean of their vibrations and 1e4 times the offset case's
-   energy left at T minimised (twist weighted as 1 mrad = 1 mm, as the residual is
-   reported), each replayed in the same loop by CVODES; the report compares its residual on
-   the offset payload with the centred design's tracked by the LQI there. (Measured at
-   N = 100, sampled loop: 19 iterations; the offset case rings 9x (u), 11x (v) and 1.6x
-   (phi) less than the centred design tracked by the LQI. Without the hold at T it rang
-   2.6-4x more: the integrators then still moved the joints after T.)
+   T (``end_rest="held"``), the mean of their vibrations during the move (twist rates
+   weighted as 1 mrad = 1 mm, as the residual is reported) and 1e4 times the offset case's
+   energy left at T minimised, each replayed in the same loop by CVODES; the report compares
+   its residual on the offset payload with the centred design's tracked by the LQI there.
+   (Measured at N = 100, sampled loop: 19 iterations; the offset case rings 9x (u), 11x (v)
+   and 1.6x (phi) less than the centred design tracked by the LQI. Without the hold at T it
+   rang 2.6-4x more: its LQI's output at T was not its holding input, and the integrator
+   wound it there after T. ``--loop continuous`` with these weights is not measured.)
 
 ``report.md`` gathers the residual vibration after T of every combination. Exit status 0 when
 both designs converged and their replays confirm them, 1 otherwise, 2 for bad input.

@@ -269,3 +269,15 @@ def test_run_optimal_ptp_passes_the_callers_ipopt_options():
     for cap in (1, 3):
         capped = run_optimal_ptp(ipopt_options={"ipopt.max_iter": cap}, **kw)
         assert capped.summary["nlp_iterations"] == cap and capped.summary["status"] != "ok"
+
+
+def test_run_optimal_ptp_refuses_a_bad_end_before_any_solve():
+    """Checked up front, not after a continuation's solve of minutes: one sentence each."""
+    from flexarm import FlexarmError
+    from flexarm.optimal_ptp import run_optimal_ptp
+
+    for kw, match in ((dict(end_rest="held"), "needs closed_loop=True"),
+                      (dict(end_rest="some", closed_loop=True), "end_rest takes"),
+                      (dict(loop="digital", closed_loop=True), "loop 'sampled'")):
+        with pytest.raises(FlexarmError, match=match):
+            run_optimal_ptp(overrides={"payload.offset": [0.0, -0.05, 0.0]}, **kw)
