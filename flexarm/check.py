@@ -30,6 +30,7 @@ from scipy.optimize import brentq
 
 from .energies import build_energies
 from .errors import FlexarmError
+from .interrupts import raise_if_interrupted
 from .linearize import static_input
 from .model import Model, load_model
 from .spec import quadrature_needed
@@ -180,8 +181,10 @@ def _check_energy(model, rng):
     try:
         xs = np.array(F(x0=np.concatenate([q0, qd0]))["xf"])
     except RuntimeError as exc:
+        raise_if_interrupted()  # Ctrl-C swallowed by CVODES: an interrupt, not a failed check
         return Check("energy_conserved", False, None, ENERGY_DRIFT,
                      f"the free motion could not be integrated ({str(exc).splitlines()[-1][:80]})")
+    raise_if_interrupted()  # one that CVODES recovered from
     n = free.nq
     e0 = free.kinetic_energy(q0, qd0) + free.potential_energy(q0)
     es = [free.kinetic_energy(c[:n], c[n:]) + free.potential_energy(c[:n]) for c in xs.T]

@@ -615,7 +615,12 @@ def main(argv=None):
         # (not in a sweep: it writes the summary of the finished cases before it exits)
         with recording(exit_after=None if args.command == "sweep" else 5.0):
             try:
-                return args.func(args)
+                code = args.func(args)
+                # a Ctrl-C that CasADi swallowed and the command finished after: still an
+                # interrupt (a sweep reports its own, with the summary of its finished cases)
+                if args.command != "sweep" and interrupted():
+                    raise KeyboardInterrupt
+                return code
             except (KeyboardInterrupt, FlexarmError):
                 raise
             except Exception:

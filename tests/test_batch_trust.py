@@ -459,6 +459,27 @@ def test_ctrl_c_of_ptp_exits_130_and_writes_no_result(tmp_path):
     assert "Traceback" not in err and not (tmp_path / "ptp.npz").exists()
 
 
+def test_a_command_that_finishes_after_a_swallowed_ctrl_c_exits_130():
+    """A command whose Ctrl-C CasADi swallowed (here: received and discarded, as CasADi's
+    callbacks do) and that then finished normally: before, exit 0 as if never interrupted;
+    now 130 with the one-line message."""
+    code = ("import os, signal, sys, time\n"
+            "import flexarm.cli as cli\n"
+            "def swallowed(args):\n"
+            "    try:\n"
+            "        os.kill(os.getpid(), signal.SIGINT)\n"
+            "        time.sleep(0.05)\n"
+            "    except KeyboardInterrupt:\n"
+            "        pass\n"
+            "    return 0\n"
+            "cli.cmd_fk = swallowed\n"
+            "sys.exit(cli.main(['fk']))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 130 and "interrupted" in out.stderr, (out.returncode, out.stderr)
+    assert "Traceback" not in out.stderr
+
+
 def test_ctrl_c_of_a_dask_local_sweep_prints_no_worker_tracebacks(tmp_path):
     """Before: Ctrl-C (SIGINT to the terminal's process group) printed KeyboardInterrupt
     tracebacks from every local Dask worker."""
