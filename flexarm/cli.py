@@ -325,6 +325,11 @@ def cmd_optimize(args):
         raise FlexarmError(f"--loop takes 'sampled' or 'continuous', got {args.loop!r}.")
     if args.loop is not None and not args.closed_loop:
         raise FlexarmError("--loop sets where the LQI acts inside the NLP: it needs --closed-loop.")
+    if args.end_rest not in (None, "nominal", "held", "all"):
+        raise FlexarmError(f"--end-rest takes 'nominal', 'held' or 'all', got {args.end_rest!r}.")
+    if args.end_rest is not None and not args.closed_loop:
+        raise FlexarmError("--end-rest sets what the LQIs inside the NLP do at T: it needs "
+                           "--closed-loop.")
     n_models = max(1, len(offsets)) + (1 if args.warm_start else 0)
     if args.N * n_models > MAX_INTERVALS:
         raise FlexarmError(
@@ -357,6 +362,7 @@ def cmd_optimize(args):
                                  objective=objective, limits=limits, cases=cases,
                                  robust=args.robust, hold=args.hold,
                                  closed_loop=args.closed_loop, loop=args.loop or "sampled",
+                                 end_rest=args.end_rest or "nominal",
                                  warm_start=_warm_start(args.warm_start),
                                  progress=not args.json, out=out)
         files = write_results(result, out)
@@ -368,6 +374,7 @@ def cmd_optimize(args):
         _print_json({k: s.get(k) for k in keys} | {"cases": s.get("case_results", []),
                                                    "closed_loop": args.closed_loop,
                                                    "loop": s.get("loop"),
+                                                   "end_rest": s.get("end_rest"),
                                                    "out": str(out), "files": files})
     else:
         print(f"{s['model']}: {s['status']} ({s['message']}); IPOPT {s['nlp_iterations']} "
@@ -564,6 +571,10 @@ def build_parser():
                    help="with --closed-loop, where the LQI acts inside the NLP: at the input "
                         "intervals, held (sampled, the default) or at every collocation point "
                         "(continuous)")
+    p.add_argument("--end-rest", default=None, metavar="{nominal,held,all}",
+                   help="with --closed-loop, what T asks of the payloads after the first: pay "
+                        "for what is left to settle (nominal, the default), their LQI's output "
+                        "at T their own holding input (held), or rest (all)")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",
                    help="input bounds, one per joint, N m or N (default: the model file's "
                         "joints.tau_max, else 3x the static load plus the input for the "

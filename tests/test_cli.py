@@ -127,6 +127,7 @@ def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path)
     for key in ("status", "T", "solve_s", "nlp_iterations", "residual_tip", "lqi_residual_tip"):
         assert key in data, key
     assert data["closed_loop"] and data["loop"] == "sampled" and len(data["cases"]) == 2
+    assert data["end_rest"] == "nominal"
     assert [c["overrides"]["payload.offset"] for c in data["cases"]] == [[0, 0, 0], [0, -0.05, 0]]
     assert all(set(c["residual_tip"]) == {"u", "v", "phi"} for c in data["cases"])
     assert json.loads((tmp_path / "summary.json").read_text())["closed_loop"] is True
@@ -146,6 +147,8 @@ def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path)
     (("--set", "link3.length=-1"), "'link3.length' must be a positive number"),
     (("--loop", "continuous"), "it needs --closed-loop"),
     (("--loop", "digital"), "--loop takes 'sampled' or 'continuous'"),
+    (("--end-rest", "held"), "it needs --closed-loop"),
+    (("--end-rest", "some"), "--end-rest takes 'nominal', 'held' or 'all'"),
 ])
 def test_cli_optimize_bad_input(args, needle, tmp_path):
     out = run("optimize", *args, "--out", str(tmp_path))
