@@ -30,7 +30,7 @@ from scipy.optimize import brentq
 
 from .energies import build_energies
 from .errors import FlexarmError
-from .interrupts import raise_if_interrupted
+from .interrupts import checked_call
 from .linearize import static_input
 from .model import Model, load_model
 from .spec import quadrature_needed
@@ -178,13 +178,11 @@ def _check_energy(model, rng):
                        # iteration needs no Jacobians and 5x fewer steps than BDF here
                        "linear_multistep_method": "adams",
                        "nonlinear_solver_iteration": "functional"})
-    try:
-        xs = np.array(F(x0=np.concatenate([q0, qd0]))["xf"])
+    try:  # a Ctrl-C is an interrupt, not a failed check
+        xs = np.array(checked_call(F, x0=np.concatenate([q0, qd0]))["xf"])
     except RuntimeError as exc:
-        raise_if_interrupted()  # Ctrl-C swallowed by CVODES: an interrupt, not a failed check
         return Check("energy_conserved", False, None, ENERGY_DRIFT,
                      f"the free motion could not be integrated ({str(exc).splitlines()[-1][:80]})")
-    raise_if_interrupted()  # one that CVODES recovered from
     n = free.nq
     e0 = free.kinetic_energy(q0, qd0) + free.potential_energy(q0)
     es = [free.kinetic_energy(c[:n], c[n:]) + free.potential_energy(c[:n]) for c in xs.T]

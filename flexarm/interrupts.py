@@ -2,15 +2,15 @@
 
 CasADi's SUNDIALS and IPOPT interfaces call Python's signal check from inside the solver; the
 ``KeyboardInterrupt`` raised there is swallowed and the solver returns an error instead
-(``CV_RHSFUNC_FAIL``, ``CV_LSETUP_FAIL``, "IPOPT did not converge"). Inside
-:func:`recording` a SIGINT is counted before the previous handler runs, and callers turn a
-solver error that followed one into ``KeyboardInterrupt``::
+(``CV_RHSFUNC_FAIL``, ``CV_LSETUP_FAIL``, "IPOPT did not converge"), or CVODES retries the
+step and succeeds. Inside :func:`recording` a SIGINT is counted before the previous handler
+runs, and :func:`checked_call` turns a call after which one was counted into
+``KeyboardInterrupt``, whether the call failed or returned::
 
     with recording():
         try:
-            F(x0=x0)
+            checked_call(F, x0=x0)      # Ctrl-C: KeyboardInterrupt, not a failure
         except RuntimeError:
-            raise_if_interrupted()      # Ctrl-C: KeyboardInterrupt, not a failure
             ...                         # a genuine solver failure
 
 A handler is installed only in the main thread (Python delivers signals there) and only when
@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 
-__all__ = ["recording", "interrupted", "raise_if_interrupted"]
+__all__ = ["recording", "interrupted", "raise_if_interrupted", "checked_call"]
 
 _HANDLED = [0]  # SIGINTs the Python-level handler has seen (the watchdog compares)
 _active = []  # the recorders of the enclosing `recording` blocks, outermost first
@@ -54,6 +54,17 @@ def raise_if_interrupted():
     :func:`recording` block (call it where a solver error is handled)."""
     if interrupted():
         raise KeyboardInterrupt
+
+
+def checked_call(function, *args, **kwargs):
+    """Call ``function`` (a CasADi function, an integrator) and raise ``KeyboardInterrupt``
+    afterwards, whether it returned or failed, when a SIGINT arrived inside an enclosing
+    :func:`recording` block: CasADi swallows a Ctrl-C into an error flag, and CVODES may even
+    recover from it (a retried step) and return as if never interrupted."""
+    try:
+        return function(*args, **kwargs)
+    finally:
+        raise_if_interrupted()
 
 
 def _watchdog(read_fd, grace_s, code):

@@ -33,7 +33,7 @@ import numpy as np
 from .controllers import CallableController, as_controller, tracking
 from .equations import JACOBIANS
 from .errors import ControllerError, SimulationError
-from .interrupts import raise_if_interrupted
+from .interrupts import checked_call
 from .io import atomic_path, versions
 from .outputs import Outputs, tip_deformation
 from .references import Reference, trajectory_reference
@@ -525,14 +525,12 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
                 F = cache[grid] = ca.integrator("closed_loop", "cvodes", dae, 0.0, list(grid),
                                                 opts)
         try:
-            res = F(**args)
+            res = checked_call(F, **args)  # Ctrl-C is an interrupt, not a failure
         except RuntimeError as exc:
-            raise_if_interrupted()  # CVODES/IDAS swallow Ctrl-C into an error flag
             status = "integrator_failure"
             message = (f"the {loop.integrator.upper()} integration failed after t = {a:.6g} s: "
                        f"{_solver_message(exc)}")
             break
-        raise_if_interrupted()  # a Ctrl-C that CasADi swallowed and recovered from
         _accumulate(stats, F.stats())
         chunk = np.array(res["xf"]).T
         bad = _first_outside(chunk, stroke)  # every point, the chunk's unrecorded end too
@@ -643,18 +641,17 @@ def _run_sampled(loop, q0, qd0, times, opts, noise, seed):
                                             span, opts)
         try:
             if hybrid is None:
-                nxt = np.array(F(x0=x_state, p=u_app)["xf"]).ravel()
+                nxt = np.array(checked_call(F, x0=x_state, p=u_app)["xf"]).ravel()
             else:
-                both = np.array(F(x0=np.concatenate([x_state, xc]),
-                                  p=np.concatenate([u_app, y_held, [t_ev]]))["xf"]).ravel()
+                both = np.array(checked_call(F, x0=np.concatenate([x_state, xc]),
+                                             p=np.concatenate([u_app, y_held, [t_ev]]))["xf"]
+                                ).ravel()
                 nxt, xc = both[:2 * n], both[2 * n:]
         except RuntimeError as exc:
-            raise_if_interrupted()
             status = "integrator_failure"
             message = (f"the CVODES integration failed after t = {t_ev:.6g} s: "
                        f"{_solver_message(exc)}")
             break
-        raise_if_interrupted()  # a Ctrl-C that CasADi swallowed and recovered from
         _accumulate(stats, F.stats())
         if _outside(nxt, stroke):
             t_cross, last = _locate_crossing(dae, "cvodes", opts, x_state, t_ev, span, stroke,
@@ -877,12 +874,7 @@ def _locate_crossing(dae, integrator, opts, start, t0, span, stroke, post, p=Non
     while hi - lo > 1e-6:
         mid = 0.5 * (lo + hi)
         F = ca.integrator("crossing", integrator, dae, 0.0, mid, opts)
-        try:
-            x = np.array(F(**args)["xf"]).ravel()
-        except RuntimeError:  # Ctrl-C swallowed by CVODES is an interrupt, not a failure
-            raise_if_interrupted()
-            raise
-        raise_if_interrupted()
+        x = np.array(checked_call(F, **args)["xf"]).ravel()  # Ctrl-C: an interrupt
         if _outside(x, stroke):
             hi = mid
         else:
