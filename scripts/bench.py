@@ -314,7 +314,6 @@ def bench_optimize_robust():
     designs over 2 and 5 payloads, and the minimum-time move with a bound on its residual
     (each one run: minutes each)."""
     from flexarm.optimal_ptp import run_optimal_ptp
-    from flexarm.optimize import Objective
     from flexarm.verify import track, verify
 
     say("optimize beyond one nominal payload (paper PTP, N = 100, T = 1.5 s; one run each)")
@@ -327,15 +326,13 @@ def bench_optimize_robust():
     centred = run_optimal_ptp(T=1.5, N=100)
     arm_off, ctrl_off, _ = build_ptp(overrides={"payload.offset": list(OFFSETS[1])})
     tracked = track(arm_off, ctrl_off, centred.trajectory, own_equilibria=True)
+    from optimise_ptp import robust_design
+
     for k in (2, 5):
-        # as scripts/optimise_ptp.py --robust: from the centred design, each LQI holding its
-        # payload at T; 5 payloads stall (measured: 44-50 iterations without progress), so
-        # they are capped at 100 iterations
-        r = run_optimal_ptp(T=1.5, N=100, cases=[{"payload.offset": list(o)} for o in OFFSETS[:k]],
-                            robust="mean", closed_loop=True, end_rest="held",
-                            objective=Objective(terminal=1e4, twist_length=1.0),
-                            warm_start=centred.trajectory,
-                            ipopt_options={"ipopt.max_iter": 100} if k > 2 else None)
+        # as scripts/optimise_ptp.py --robust; 5 payloads stall (measured: 44-50 iterations
+        # without progress), so they are capped at 100 iterations
+        r = robust_design(centred.trajectory, OFFSETS[:k],
+                          ipopt_options={"ipopt.max_iter": 100} if k > 2 else None)
         s = r.summary
         worst = max(c["residual_tip"]["v"] for c in s.get("case_results", [])) \
             if s.get("case_results") else float("nan")

@@ -49,6 +49,18 @@ def _row(design, on, method, residual, peak_tau):
             + ", ".join(f"{x:.4g}" for x in peak_tau) + " |")
 
 
+def robust_design(centred, offsets, T=1.5, N=100, loop="sampled", progress=False,
+                  ipopt_options=None):
+    """One feedforward for the payloads at ``offsets`` (m in frame {4}), each under its own
+    LQI inside the NLP, each LQI holding its payload at T, started from ``centred`` (the
+    centred design's Trajectory); returns :func:`run_optimal_ptp`'s result."""
+    return run_optimal_ptp(T=T, N=N, progress=progress, robust="mean", closed_loop=True,
+                           loop=loop, end_rest="held",
+                           objective=Objective(terminal=1e4, twist_length=1.0),
+                           warm_start=centred, ipopt_options=ipopt_options,
+                           cases=[{"payload.offset": list(o)} for o in offsets])
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--T", type=float, default=1.5, help="manoeuvre time, s (default 1.5)")
@@ -81,12 +93,8 @@ def main(argv=None):
         if args.robust:
             print("optimising one feedforward for both payloads (closed loop, mean) ...",
                   flush=True)
-            robust = run_optimal_ptp(T=args.T, N=args.N, progress=True, robust="mean",
-                                     closed_loop=True, loop=args.loop, end_rest="held",
-                                     objective=Objective(terminal=1e4, twist_length=1.0),
-                                     warm_start=centred.trajectory,
-                                     cases=[{"payload.offset": [0.0, 0.0, 0.0]},
-                                            {"payload.offset": OFFSET}])
+            robust = robust_design(centred.trajectory, [[0.0, 0.0, 0.0], OFFSET], args.T,
+                                   args.N, args.loop, progress=True)
             write_results(robust, out / "robust")
     except FlexarmError as exc:
         print(f"optimise_ptp: error: {exc}", file=sys.stderr)
