@@ -591,11 +591,20 @@ def _watch_parent(parent):
 
 
 def _worker_init(parent):
-    """In each pool worker: leave Ctrl-C to the parent (which stops the workers), and end
-    when the parent dies, whatever killed it (SIGKILL, SIGTERM): the kernel's parent-death
-    signal on Linux, and everywhere a thread that watches the parent's pid."""
+    """In each pool worker: one BLAS thread, leave Ctrl-C to the parent (which stops the
+    workers), and end when the parent dies, whatever killed it (SIGKILL, SIGTERM): the
+    kernel's parent-death signal on Linux, and everywhere a thread that watches the parent's
+    pid.
+
+    The workers are the parallelism: OpenBLAS's own threads (scipy's, after the LQI design's
+    LAPACK calls) spin on a core for about 0.1 s per case, which took the other worker's core
+    (measured, 64 cases on 2 cores: 8.4 s with them, 6.4 s without). Dask's nanny does the
+    same for its workers (``OPENBLAS_NUM_THREADS=1``)."""
     import signal
 
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         try:

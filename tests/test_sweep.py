@@ -176,3 +176,30 @@ def test_ctrl_c_leaves_every_finished_case_usable_and_resume_completes(tmp_path)
     assert len(read_summary(out)) == 48
     assert all((out / "cases" / name).stat().st_mtime_ns == t for name, t in stamps.items())
     assert not list((out / "cases").glob(".*.tmp.*"))
+
+
+def _blas_threads():
+    from threadpoolctl import threadpool_info
+
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+
+def test_pool_workers_run_one_blas_thread_each():
+    """The sweep's processes are its parallelism: a worker whose OpenBLAS keeps its own
+    threads spins them on the other worker's core after every LAPACK call (64 cases on 2
+    cores: 8.4 s with them, 6.4 s without). The parent is given 2 BLAS threads here, so the
+    forked worker inherits 2 unless the sweep's initializer limits it, on any machine."""
+    import importlib
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from threadpoolctl import threadpool_limits
+
+    sweep_module = importlib.import_module("flexarm.sweep")
+    with threadpool_limits(2):
+        assert _blas_threads() and max(_blas_threads()) == 2
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
+                                 initializer=sweep_module._worker_init,
+                                 initargs=(os.getpid(),)) as pool:
+            assert pool.submit(_blas_threads).result() == [1] * len(_blas_threads())
