@@ -5,10 +5,19 @@ found, or ``FLEXARM_CODEGEN=0`` is set, the Function runs on CasADi's virtual ma
 flexarm says so once. A compiled library is cached under ``FLEXARM_CACHE`` (default
 ``~/.cache/flexarm``), keyed by the Function's serialised form, the compiler flags and the
 CasADi version, so the compilation is paid once per model and machine.
+
+Most Functions compile at ``-O1``: the per-point derivatives are hundreds of thousands of
+instructions, and gcc's time grows steeply with the optimisation level on code that size.
+A small, hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles
+for this machine's CPU at ``-O3 -march=native`` (FMA and vector instructions), its library
+then keyed by the CPU as well; measured on the paper's arm, the PTP's integration 0.131 ->
+0.109 s (5920 -> 5682 steps, the same run to 1.3e-7), where the (8,8) modes' ODE took
+828 s to compile at ``-O3`` against 92 s at ``-O1`` (hence :data:`FAST_LIMIT`).
 """
 
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -18,9 +27,14 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compile_function", "cache_dir", "compiler"]
+__all__ = ["compile_function", "cache_dir", "compiler", "FLAGS", "FAST_FLAGS", "FAST_LIMIT"]
 
+#: gcc flags of every compiled Function
 FLAGS = ["-O1", "-fPIC", "-shared"]
+#: gcc flags of a small hot Function (``fast=True``): optimised for this machine's CPU
+FAST_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
+#: the largest Function (instructions on CasADi's VM, with its companions) given FAST_FLAGS
+FAST_LIMIT = 60_000
 _SCHEME = 3  # bump when the generated code changes for the same Function
 _warned = set()
 
@@ -43,7 +57,17 @@ def compiler():
     return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
 
 
-def compile_function(fun, companions=(), options=None, stats=None):
+def _cpu():
+    """What ``-march=native`` compiles for: the CPU's model and instruction-set flags."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            lines = [ln for ln in fh if ln.startswith(("model name", "flags"))]
+        return "".join(sorted(set(lines)))
+    except OSError:
+        return platform.machine() + platform.processor()
+
+
+def compile_function(fun, companions=(), options=None, stats=None, fast=False):
     """Return ``fun`` compiled to C, loaded once as a CasADi external, or ``fun`` itself.
 
     Parameters
@@ -57,7 +81,10 @@ def compile_function(fun, companions=(), options=None, stats=None):
         Options of the loaded external (``enable_fd``, ``is_diff_in``, ...).
     stats : dict, optional
         Filled with ``compile_s`` (0 when the cache had it), ``cached`` and ``compiled``
-        (bool) and ``library`` (its path, or None).
+        (bool), ``library`` (its path, or None) and ``flags``.
+    fast : bool
+        A small hot Function: :data:`FAST_FLAGS` when it has at most :data:`FAST_LIMIT`
+        instructions (:data:`FLAGS` otherwise, and if the compiler refuses them).
 
     Returns
     -------
@@ -65,21 +92,34 @@ def compile_function(fun, companions=(), options=None, stats=None):
         The external (``fun`` on CasADi's virtual machine without a compiler).
     """
     stats = {} if stats is None else stats
-    stats.update(compile_s=0.0, cached=False, compiled=False, library=None)
+    stats.update(compile_s=0.0, cached=False, compiled=False, library=None, flags=None)
     options = dict(options or {})
     cc = compiler()
     if cc is None:
         _say("nocc", "no C compiler found (or FLEXARM_CODEGEN=0): running on CasADi's virtual "
                      "machine, slower but the same numbers.")
         return fun
+    if fast and sum(f.n_instructions() for f in (fun, *companions)) <= FAST_LIMIT:
+        out = _compile(fun, companions, options, stats, cc, FAST_FLAGS, quiet=True)
+        if out is not None:
+            return out
+    out = _compile(fun, companions, options, stats, cc, FLAGS, quiet=False)
+    return fun if out is None else out
+
+
+def _compile(fun, companions, options, stats, cc, flags, quiet):
+    """The loaded library of ``fun`` built with ``flags`` (from the cache when there), or
+    None when the compiler failed (said once unless ``quiet``)."""
     key = hashlib.sha256()
     for f in (fun, *companions):
         key.update(f.serialize().encode())
-    key.update(repr((_SCHEME, FLAGS, ca.__version__, cc)).encode())
+    key.update(repr((_SCHEME, flags, ca.__version__, cc)).encode())
+    if "-march=native" in flags:
+        key.update(_cpu().encode())
     name = fun.name()
     lib = cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
     if lib.exists():
-        stats.update(cached=True, compiled=True, library=str(lib))
+        stats.update(cached=True, compiled=True, library=str(lib), flags=" ".join(flags))
         return ca.external(name, str(lib), options)
     lib.parent.mkdir(parents=True, exist_ok=True)
     _say(f"compile-{lib.name}", f"compiling {name} to C once (cached in {lib.parent}).")
@@ -93,15 +133,18 @@ def compile_function(fun, companions=(), options=None, stats=None):
         gen.generate(tmp + os.sep)
         out = Path(tmp) / "lib.so"
         try:
-            subprocess.run([cc, *FLAGS, str(src), "-o", str(out)], check=True,
+            subprocess.run([cc, *flags, str(src), "-o", str(out)], check=True,
                            capture_output=True, text=True)
         except (subprocess.CalledProcessError, OSError) as exc:
+            if quiet:  # e.g. a compiler without -march=native: the caller tries FLAGS
+                return None
             detail = getattr(exc, "stderr", "") or str(exc)
             _say("ccfail", f"compiling {name} failed ({detail.strip()[:200]}); running on "
                            "CasADi's virtual machine.")
-            return fun
+            return None
         tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
         shutil.copyfile(out, tmp_lib)
         os.replace(tmp_lib, lib)
-    stats.update(compile_s=time.perf_counter() - start, compiled=True, library=str(lib))
+    stats.update(compile_s=time.perf_counter() - start, compiled=True, library=str(lib),
+                 flags=" ".join(flags))
     return ca.external(name, str(lib), options)

@@ -163,7 +163,10 @@ class Equations:
         stats = {}
         options = ({"enable_fd": True, "fd_method": "forward"} if jacobian == "differences"
                    else {"is_diff_in": diff_in})
-        out = compile_function(fun, companions, options, stats)
+        # the ODE is the integrators' hot loop: compiled for this CPU when it is small
+        # (codegen.FAST_FLAGS); the implicit residual also serves the NLPs, whose IPOPT
+        # outcomes move with rounding, so it keeps the portable flags
+        out = compile_function(fun, companions, options, stats, fast=kind == "ode")
         stats["jacobian"] = jacobian if stats.get("compiled") else "exact"
         self._stats[(kind, jacobian)] = stats
         return out
