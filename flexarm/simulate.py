@@ -138,8 +138,10 @@ class SimulationResult:
                     metrics=self.metrics)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, metadata=np.array(json.dumps(meta, default=_plain)),
-                                    **self.arrays())
+                # uncompressed: float histories deflate by 11 % only, at 26x the time (the
+                # paper's PTP: 643 against 569 kB, 0.8 against 22 ms, a tenth of a sweep case)
+                np.savez(fh, metadata=np.array(json.dumps(meta, default=_plain)),
+                         **self.arrays())
         if csv_too:
             buf = io.StringIO()
             w = csv.writer(buf)
@@ -508,11 +510,12 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
     status, message = "ok", f"reached tf = {tf:g} s"
     k_out = 1
     for a, b in zip(bounds[:-1], bounds[1:]):
-        grid_abs = [tt for tt in times[k_out:] if tt <= b + 1e-12]
+        ahead = times[k_out:]
+        grid_abs = ahead[ahead <= b + 1e-12].tolist()
         record = len(grid_abs)
         if not grid_abs or abs(grid_abs[-1] - b) > 1e-12:
             grid_abs = grid_abs + [b]
-        grid = tuple(round(g - a, 12) for g in grid_abs)
+        grid = tuple(np.round(np.asarray(grid_abs) - a, 12).tolist())
         args = {"x0": state, "p": a}
         if idas:  # a new IDAS each chunk, started with consistent derivatives
             xdot = np.array(post(0.0, a, state)[2]).ravel()
@@ -851,10 +854,14 @@ def _stroke_message(model, state, stroke, t_cross):
 
 
 def _first_outside(chunk, stroke):
-    for i, row in enumerate(chunk):
-        if _outside(row, stroke):
-            return i
-    return None
+    """Index of the first row of ``chunk`` (one state per row) outside the stroke (NaN is
+    outside, as in :func:`_outside`), or None."""
+    bad = np.zeros(len(chunk), dtype=bool)
+    for j, L in stroke:
+        r = chunk[:, j]
+        bad |= ~((r > 0.0) & (r < L))
+    first = np.flatnonzero(bad)
+    return int(first[0]) if first.size else None
 
 
 def _locate_crossing(dae, integrator, opts, start, t0, span, stroke, post, p=None):
