@@ -1,4 +1,5 @@
-"""Sweep rows of scripts/bench.py: 8 paper PTP cases on 1 and on 2 local workers, the
+"""Sweep rows of scripts/bench.py: 8 and 64 paper PTP cases on 1 and on 2 local workers
+(the speed-up from the 64: at 8 the pool's start is a third of the 2-worker wall), the
 machine's own ceiling for the speed-up, and (``--only sweep1000``) 1,000 cases."""
 
 import multiprocessing
@@ -60,7 +61,22 @@ def bench_sweep(row, repeat=3, say=print):
             row("  per case: median simulation wall time in the sweep", per_case, "s",
                 f"single flexarm ptp run (median): {single_wall:.3f} s "
                 f"({100 * (per_case / single_wall - 1):+.0f} %)", key="sweep_8_simulation")
-    row("speed-up, 2 workers over 1", totals[1] / totals[2], "x", "target >= 1.8",
+    row("  8 cases: speed-up, 2 workers over 1", totals[1] / totals[2], "x",
+        key="sweep_8_speedup_2_workers")
+    many = [{"payload.offset": [-0.0707 * k / 63, -0.0707 * k / 63, 0.0]} for k in range(64)]
+    walls = {1: [], 2: []}
+    for _ in range(repeat):
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as out:
+                t = time.perf_counter()
+                sweep("spherical_rrp", "lqi_paper", many, out, workers=workers, progress=False,
+                      plots=False)
+                walls[workers].append(time.perf_counter() - t)
+    walls = {k: statistics.median(v) for k, v in walls.items()}
+    for workers in (1, 2):
+        row(f"sweep of 64 cases, {workers} worker{'s' if workers > 1 else ''}", walls[workers],
+            "s", key=f"sweep_64_{workers}_workers")
+    row("speed-up, 2 workers over 1 (64 cases)", walls[1] / walls[2], "x", "target >= 1.8",
         key="sweep_speedup_2_workers")
     row("  the machine's ceiling now: 2 processes of pure-Python work over 1", pool_ceiling(),
         "x", "no flexarm: other processes sharing the cores", key="sweep_ceiling_2_workers")
