@@ -15,7 +15,8 @@ Rows:
   both Newton matrices (steps, Newton iterations, failures, Jacobian evaluations), and
   undamped.
 - sweep: 8 and 64 cases on 1 and 2 workers (the speed-up from the 64), and the machine's own
-  ceiling (a pool of pure-Python work); sweep1000: 1,000 cases (payload offset x mass) on 2 workers (minutes).
+  ceiling (a pool of pure-Python work); sweep1000: 1,000 cases (payload offset x mass) on 2
+  workers (minutes).
 - optimize: the paper's PTP optimised on the full model (N = 100, T = 1.5 s, Radau degree 3):
   IPOPT's solve time and iterations, the time per derivative evaluation (point-by-point vs
   CasADi's own AD of the NLP), and the replay's residual vibration against the LQI step.
