@@ -317,6 +317,24 @@ class Equations:
         return ca.Function(f"{self.name}_ode_jacobian", [x, tau, p], list(blocks[:2]),
                            ["x", "tau", "p"], ["A", "B"])
 
+    def energy(self, compiled=True):
+        """The energies ``(q, qd, p) -> (T, V, strain, gravity)`` (every recorded sample of a
+        simulation evaluates them).
+
+        Parameters
+        ----------
+        compiled : bool
+            Compiled to C once per model structure (cached on disk; the VM without a
+            compiler), or the SX Function.
+
+        Returns
+        -------
+        casadi.Function
+        """
+        if not compiled:
+            return self.parametric["energy"]
+        return self._memo(("energy", True), lambda: compile_function(self.parametric["energy"]))
+
     def compile_stats(self, kind="ode", jacobian="differences"):
         """The compilation of a compiled product (``kind`` "ode" or "implicit"): a dict with
         ``compile_s``, ``cached``, ``compiled``, ``library`` and ``jacobian`` (empty before

@@ -301,7 +301,9 @@ class _Loop:
         return ca.fmin(ca.fmax(u, -ca.DM(tau_max)), ca.DM(tau_max))
 
     def continuous(self):
-        """The DAE dict and a Function (t, X) -> (u_cmd, u_applied, Xdot explicit)."""
+        """The DAE dict, a Function (s, t0, X) -> (u_cmd, u_applied, Xdot explicit) and one
+        of the inputs alone (s, t0, X) -> (u_cmd, u_applied), which the recorded samples
+        need without the ODE's evaluation (a sixth of a sweep case's time otherwise)."""
         n, nj, nc, nr = self.n, self.nj, self.nc, self.nr
         X = ca.MX.sym("X", 2 * n + nc + nr)
         s, t0 = ca.MX.sym("s"), ca.MX.sym("t0")
@@ -319,14 +321,15 @@ class _Loop:
         xdot = self.model.equations.ode(jacobian=self.jacobian)(x, u, self.p)
         explicit = ca.vertcat(xdot, xc_dot, td_dot)
         post = ca.Function("post", [s, t0, X], [u_cmd, u, explicit])
+        inputs = ca.Function("inputs", [s, t0, X], [u_cmd, u])
         if self.integrator == "cvodes":
-            return {"x": X, "t": s, "p": t0, "ode": explicit}, post
+            return {"x": X, "t": s, "p": t0, "ode": explicit}, post, inputs
         qdd = ca.MX.sym("qdd", n)
         alg = self.model.equations.implicit(jacobian=self.jacobian)(x[:n], x[n:], qdd, u,
                                                                     self.p)
         dae = {"x": X, "z": qdd, "t": s, "p": t0,
                "ode": ca.vertcat(x[n:], qdd, xc_dot, td_dot), "alg": alg}
-        return dae, post
+        return dae, post, inputs
 
 
 def _column(expr, n, what, against):
@@ -488,7 +491,7 @@ def _chunks(breakpoints, tf):
 
 def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
     model, n = loop.model, loop.n
-    dae, post = loop.continuous()
+    dae, post, inputs = loop.continuous()
     idas = loop.integrator == "idas"
     if idas:
         # every (re)start gets consistent derivatives from the explicit equations, so IDAS
@@ -557,7 +560,7 @@ def _run_continuous(loop, q0, qd0, times, opts, noise, seed):
     X = np.array(out_x)
     t = np.array(out_t)
     if X.shape[0]:
-        cmd, app, _ = post.map(X.shape[0])(np.zeros((1, X.shape[0])), t[None, :], X.T)
+        cmd, app = inputs.map(X.shape[0])(np.zeros((1, X.shape[0])), t[None, :], X.T)
         u_cmd, u_app = np.array(cmd).T, np.array(app).T
     else:
         u_cmd = u_app = np.zeros((0, loop.nj))
@@ -763,7 +766,8 @@ def _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, messag
     m = X.shape[0]
     q, qd = X[:, :n], X[:, n:2 * n]
     xc = X[:, 2 * n:2 * n + loop.nc] if m else np.zeros((0, loop.nc))
-    e = model.dynamics.energy.map(m)(q.T, qd.T) if m else (np.zeros(0), np.zeros(0))
+    e = (model.equations.energy().map(m)(q.T, qd.T, model.dynamics.parameter_values) if m
+         else (np.zeros(0), np.zeros(0)))
     energy = (np.array(e[0]) + np.array(e[1])).ravel()
     u_app = np.asarray(u_app, dtype=float).reshape(m, nj)
     u_cmd = np.asarray(u_cmd, dtype=float).reshape(m, nj)

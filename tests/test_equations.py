@@ -105,6 +105,14 @@ def test_compiled_and_symbolic_ode_agree_and_compilation_is_an_argument(arm, rng
         fast = np.array(eq.ode(compiled=True, jacobian=jacobian)(x, u, p)).ravel()
         assert np.abs(fast - plain).max() < 1e-9 * np.abs(plain).max()
     assert eq.ode() is eq.ode()  # built and loaded once
+    # the energies every recorded sample evaluates: compiled equals SX to 1e-12 of the
+    # largest (no solve in them: only the C compiler's reassociation)
+    q, qd = x[:arm.nq], x[arm.nq:]
+    assert eq.energy(compiled=False) is eq.parametric["energy"]
+    plain = np.array([float(v) for v in eq.energy(compiled=False)(q, qd, p)])
+    fast = np.array([float(v) for v in eq.energy()(q, qd, p)])
+    assert np.abs(fast - plain).max() <= 1e-12 * np.abs(plain).max()
+    assert eq.energy() is eq.energy()
     with pytest.raises(ValueError, match="jacobian must be one of"):
         eq.ode(jacobian="broyden")
 
