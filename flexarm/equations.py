@@ -337,8 +337,8 @@ class Equations:
 
     def compile_stats(self, kind="ode", jacobian="differences"):
         """The compilation of a compiled product (``kind`` "ode" or "implicit"): a dict with
-        ``compile_s``, ``cached``, ``compiled``, ``library`` and ``jacobian`` (empty before
-        it was built)."""
+        ``compile_s``, ``cached``, ``compiled``, ``library``, ``flags`` and ``jacobian``
+        (empty before it was built)."""
         return dict(self._stats.get((kind, jacobian), {}))
 
     def rigid_submodel(self):

@@ -34,21 +34,33 @@ def pool_ceiling(repeat=3):
     return statistics.median(ratios)
 
 
-def bench_sweep(row, repeat=3, say=print):
-    say("sweep (8 cases of the paper's 5-s PTP, payload offsets along a line)")
-    cases = [{"payload.offset": [-0.0707 * k / 7, -0.0707 * k / 7, 0.0]} for k in range(8)]
-    run_ptp("spherical_rrp", "lqi_paper")  # warm the compiled-code cache
-    single_wall = statistics.median(run_ptp("spherical_rrp", "lqi_paper")[2].wall_s
-                                    for _ in range(repeat))
+def _along_line(n):
+    """n payload offsets from the centre to the paper's offset."""
+    return [{"payload.offset": [-0.0707 * k / (n - 1), -0.0707 * k / (n - 1), 0.0]}
+            for k in range(n)]
+
+
+def _one_and_two_workers(cases, repeat):
+    """Median walls of the sweep of ``cases`` on 1 and on 2 workers, alternated so that
+    machine noise hits both alike, and each one's rows of its last run."""
     totals, runs = {1: [], 2: []}, {}
-    for _ in range(repeat):  # alternate, so that machine noise hits both alike
+    for _ in range(repeat):
         for workers in (1, 2):
             with tempfile.TemporaryDirectory() as out:
                 t = time.perf_counter()
                 runs[workers] = sweep("spherical_rrp", "lqi_paper", cases, out, workers=workers,
                                       progress=False, plots=False)
                 totals[workers].append(time.perf_counter() - t)
-    totals = {k: statistics.median(v) for k, v in totals.items()}
+    return {k: statistics.median(v) for k, v in totals.items()}, runs
+
+
+def bench_sweep(row, repeat=3, say=print):
+    say("sweep (8 cases of the paper's 5-s PTP, payload offsets along a line)")
+    cases = _along_line(8)
+    run_ptp("spherical_rrp", "lqi_paper")  # warm the compiled-code cache
+    single_wall = statistics.median(run_ptp("spherical_rrp", "lqi_paper")[2].wall_s
+                                    for _ in range(repeat))
+    totals, runs = _one_and_two_workers(cases, repeat)
     for workers in (1, 2):
         rows = runs[workers]
         row(f"sweep of 8 cases, {workers} worker{'s' if workers > 1 else ''} (cases and summary)",
@@ -63,16 +75,7 @@ def bench_sweep(row, repeat=3, say=print):
                 f"({100 * (per_case / single_wall - 1):+.0f} %)", key="sweep_8_simulation")
     row("  8 cases: speed-up, 2 workers over 1", totals[1] / totals[2], "x",
         key="sweep_8_speedup_2_workers")
-    many = [{"payload.offset": [-0.0707 * k / 63, -0.0707 * k / 63, 0.0]} for k in range(64)]
-    walls = {1: [], 2: []}
-    for _ in range(repeat):
-        for workers in (1, 2):
-            with tempfile.TemporaryDirectory() as out:
-                t = time.perf_counter()
-                sweep("spherical_rrp", "lqi_paper", many, out, workers=workers, progress=False,
-                      plots=False)
-                walls[workers].append(time.perf_counter() - t)
-    walls = {k: statistics.median(v) for k, v in walls.items()}
+    walls, _ = _one_and_two_workers(_along_line(64), repeat)
     for workers in (1, 2):
         row(f"sweep of 64 cases, {workers} worker{'s' if workers > 1 else ''}", walls[workers],
             "s", key=f"sweep_64_{workers}_workers")
