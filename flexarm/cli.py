@@ -299,7 +299,7 @@ def _positive_list(values, what, n):
 def cmd_optimize(args):
     from .io import RunLock, ensure_dir, remove_stale_temporaries
     from .optimal_ptp import run_optimal_ptp, write_results
-    from .optimize import Limits
+    from .optimize import END_RESTS, LOOPS, Limits
 
     overrides = _overrides(args)
     if args.robust not in ("mean", "worst"):
@@ -321,12 +321,14 @@ def cmd_optimize(args):
             raise FlexarmError(f"--T must be a positive number of seconds, got {args.T}.")
     if args.N < 2:
         raise FlexarmError(f"--N must be at least 2 intervals, got {args.N}.")
-    if args.loop not in (None, "sampled", "continuous"):
-        raise FlexarmError(f"--loop takes 'sampled' or 'continuous', got {args.loop!r}.")
+    if args.loop not in (None, *LOOPS):
+        raise FlexarmError(f"--loop takes one of {', '.join(map(repr, LOOPS))}, got "
+                           f"{args.loop!r}.")
     if args.loop is not None and not args.closed_loop:
         raise FlexarmError("--loop sets where the LQI acts inside the NLP: it needs --closed-loop.")
-    if args.end_rest not in (None, "nominal", "held", "all"):
-        raise FlexarmError(f"--end-rest takes 'nominal', 'held' or 'all', got {args.end_rest!r}.")
+    if args.end_rest not in (None, *END_RESTS):
+        raise FlexarmError(f"--end-rest takes one of {', '.join(map(repr, END_RESTS))}, got "
+                           f"{args.end_rest!r}.")
     if args.end_rest is not None and not args.closed_loop:
         raise FlexarmError("--end-rest sets what the LQIs inside the NLP do at T: it needs "
                            "--closed-loop.")

@@ -15,7 +15,8 @@ import numpy as np
 
 from .errors import FlexarmError
 from .io import dumps_json, ensure_dir, versions, write_text_atomic
-from .optimize import WARM_START_OPTIONS, Limits, Objective, Trajectory, optimize_ptp
+from .optimize import (END_RESTS, LOOPS, WARM_START_OPTIONS, Limits, Objective, Trajectory,
+                       optimize_ptp)
 from .ptp import build_ptp, design_controller
 from .verify import Tolerance, verify
 
@@ -93,9 +94,10 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
         ``summary["status"]`` is ``"ok"`` only when IPOPT converged and every replay agrees
         with the NLP within ``tolerance``.
     """
-    if end_rest not in ("nominal", "held", "all") or loop not in ("sampled", "continuous"):
-        raise FlexarmError(f"end_rest takes 'nominal', 'held' or 'all' and loop 'sampled' or "
-                           f"'continuous', got {end_rest!r} and {loop!r}.")
+    if end_rest not in END_RESTS or loop not in LOOPS:
+        raise FlexarmError(f"end_rest takes one of {', '.join(map(repr, END_RESTS))} and loop "
+                           f"one of {', '.join(map(repr, LOOPS))}, got {end_rest!r} and "
+                           f"{loop!r}.")
     if end_rest != "nominal" and not closed_loop:
         raise FlexarmError(f"end_rest={end_rest!r} is for a closed-loop design: it needs "
                            f"closed_loop=True.")

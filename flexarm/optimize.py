@@ -34,7 +34,12 @@ from .outputs import tip_indices
 
 __all__ = ["Collocation", "MultipleShooting", "Transcription", "Limits", "Objective",
            "PathConstraint", "PTPProblem", "Quantities", "Term", "optimize_ptp", "Trajectory",
-           "OptimizationError", "WARM_START_OPTIONS"]
+           "OptimizationError", "WARM_START_OPTIONS", "END_RESTS", "LOOPS"]
+
+#: What a closed-loop design may ask of the models after the first at T (PTPProblem's end_rest).
+END_RESTS = ("nominal", "held", "all")
+#: How the feedback may act inside the NLP (PTPProblem's loop).
+LOOPS = ("sampled", "continuous")
 
 
 @dataclass
@@ -719,15 +724,16 @@ class PTPProblem:
         if robust not in ("mean", "worst"):
             raise OptimizationError(f"robust must be 'mean' or 'worst', not {robust!r}.")
         self.robust = robust
-        if end_rest not in ("nominal", "held", "all"):
-            raise OptimizationError(f"end_rest must be 'nominal', 'held' or 'all', not "
-                                    f"{end_rest!r}.")
+        if end_rest not in END_RESTS:
+            raise OptimizationError(f"end_rest must be one of "
+                                    f"{', '.join(map(repr, END_RESTS))}, not {end_rest!r}.")
         if end_rest != "nominal" and feedback is None:
             raise OptimizationError(f"end_rest={end_rest!r} is for a closed-loop design: give "
                                     f"the feedback that holds each model at T.")
         self.end_rest = end_rest
-        if loop not in ("continuous", "sampled"):
-            raise OptimizationError(f"loop must be 'continuous' or 'sampled', not {loop!r}.")
+        if loop not in LOOPS:
+            raise OptimizationError(f"loop must be one of {', '.join(map(repr, LOOPS))}, not "
+                                    f"{loop!r}.")
         self.loop = loop
         if horizon is None or (isinstance(horizon, str) and horizon == "free"):
             self.T = None

@@ -146,9 +146,9 @@ def test_cli_optimize_closed_loop_robust_json_has_one_case_per_payload(tmp_path)
      "unstable on the linearisation"),
     (("--set", "link3.length=-1"), "'link3.length' must be a positive number"),
     (("--loop", "continuous"), "it needs --closed-loop"),
-    (("--loop", "digital"), "--loop takes 'sampled' or 'continuous'"),
+    (("--loop", "digital"), "--loop takes one of 'sampled', 'continuous'"),
     (("--end-rest", "held"), "it needs --closed-loop"),
-    (("--end-rest", "some"), "--end-rest takes 'nominal', 'held' or 'all'"),
+    (("--end-rest", "some"), "--end-rest takes one of 'nominal', 'held', 'all'"),
 ])
 def test_cli_optimize_bad_input(args, needle, tmp_path):
     out = run("optimize", *args, "--out", str(tmp_path))
