@@ -305,11 +305,14 @@ def cmd_optimize(args):
     if args.robust not in ("mean", "worst"):
         raise FlexarmError(f"--robust takes 'mean' or 'worst', got {args.robust!r}.")
     offsets = [_finite_list(o, "--offset") for o in (args.offset or [])]
-    cases = None
-    if len(offsets) == 1:
-        overrides["payload.offset"] = offsets[0]
-    elif offsets:
-        cases = [{"payload.offset": o} for o in offsets]
+    if offsets and args.case:
+        raise FlexarmError("give the cases of a robust design either as --offset or as --case, "
+                           "not both.")
+    cases = [{"payload.offset": o} for o in offsets] or \
+        [_key_values(items, "--case") for items in args.case or []]
+    if len(cases) == 1:  # one case: a single design on that model
+        overrides.update(cases[0])
+    cases = cases if len(cases) > 1 else None
     if args.T == "free":
         T = None
     else:
@@ -332,7 +335,7 @@ def cmd_optimize(args):
     if args.end_rest is not None and not args.closed_loop:
         raise FlexarmError("--end-rest sets what the LQIs inside the NLP do at T: it needs "
                            "--closed-loop.")
-    n_models = max(1, len(offsets)) + (1 if args.warm_start else 0)
+    n_models = len(cases or [None]) + (1 if args.warm_start else 0)
     if args.N * n_models > MAX_INTERVALS:
         raise FlexarmError(
             f"--N {args.N} over {n_models} model(s) needs about "
@@ -560,21 +563,26 @@ def build_parser():
     p.add_argument("--offset", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
                    help="payload mass centre in frame {4}, m; repeat for a robust design over "
                         "several offsets")
+    p.add_argument("--case", nargs="+", action="append", metavar="KEY=VALUE",
+                   help="model overrides of one case of a robust design, value parsed as TOML; "
+                        "repeat for each case, e.g. --case tip_mass.mass=0.1 --case "
+                        "tip_mass.mass=0.15 (--offset X Y Z is --case payload.offset=[X,Y,Z])")
     p.add_argument("--warm-start", nargs="+", metavar="KEY=VALUE",
                    help="first solve the problem on the model with these overrides and start "
                         "from that solution, e.g. --warm-start payload.offset=[0,0,0] with "
                         "--offset (an offset payload rarely converges otherwise)")
     p.add_argument("--robust", default="mean", metavar="{mean,worst}",
-                   help="robust vibration term over the offsets (default mean)")
+                   help="robust vibration term over the cases (--offset or --case; default "
+                        "mean)")
     p.add_argument("--closed-loop", action="store_true",
-                   help="put the controller file's LQI (designed on each payload) inside the "
-                        "NLP: each offset transcribed in closed loop, replayed so")
+                   help="put the controller file's controller (designed on each case) inside "
+                        "the NLP: each case transcribed in closed loop, replayed so")
     p.add_argument("--loop", default=None, metavar="{sampled,continuous}",
                    help="with --closed-loop, where the LQI acts inside the NLP: at the input "
                         "intervals, held (sampled, the default) or at every collocation point "
                         "(continuous)")
     p.add_argument("--end-rest", default=None, metavar="{nominal,held,all}",
-                   help="with --closed-loop, what T asks of the payloads after the first: pay "
+                   help="with --closed-loop, what T asks of the cases after the first: pay "
                         "for what is left to settle (nominal, the default), their LQI's output "
                         "at T their own holding input (held), or rest (all)")
     p.add_argument("--tau-max", type=float, nargs="+", metavar="TAU",

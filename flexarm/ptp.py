@@ -3,6 +3,7 @@
 from .controller_files import controller_from_spec, load_controller
 from .controllers import as_controller
 from .model import load_model
+from .resources import controller_for
 from .simulate import simulate
 
 __all__ = ["run_ptp", "build_ptp", "design_controller", "simulate_task"]
@@ -16,11 +17,15 @@ def design_controller(model, spec):
 def build_ptp(model="spherical_rrp", controller="lqi_paper", overrides=None, task=None):
     """Load the model and the controller of a PTP task; returns (model, controller, spec).
 
-    ``controller`` is a controller file (path or bundled name), designed on the model, or a
-    controller object (or callable ``u = f(t, q, qd)``) used as it is; the task (start,
-    target, tf, dt) is then the controller file ``task`` (default ``"lqi_paper"``).
+    ``controller`` is a controller file (path or bundled name), designed on the model, None
+    for the bundled controller file written for the model
+    (:func:`flexarm.resources.controller_for`), or a controller object (or callable
+    ``u = f(t, q, qd)``) used as it is; the task (start, target, tf, dt) is then the
+    controller file ``task`` (default ``"lqi_paper"``).
     """
     arm = load_model(model, overrides)
+    if controller is None:
+        controller = controller_for(arm.name)
     if isinstance(controller, (str, bytes)) or hasattr(controller, "__fspath__"):
         spec = load_controller(controller)
         return arm, design_controller(arm, spec), spec

@@ -222,3 +222,40 @@ def test_a_refused_run_leaves_no_empty_output_folder(capsys, tmp_path):
     blocker.write_text("")
     code, _, err = run(capsys, "compare", "--out", str(blocker / "sub"), "--tf", "60")
     assert code == 2 and "is a file" in err
+
+
+def test_a_closed_loop_robust_design_over_any_parameter_on_another_arm(capsys, tmp_path):
+    """optimize --case on the two-link arm (no payload, no torsion): one feedforward for two
+    tip masses, each under its own LQI inside the NLP (continuous loop), each LQI's output at
+    T its own holding input (--end-rest held). The oracle is each case's CVODES replay with
+    its own LQI (rtol = atol = 1e-10), which must agree with the NLP for the case's status
+    to be "ok" (measured: 14 IPOPT iterations, about 1 s)."""
+    code, out, err = run(capsys, "optimize", "--model", "two_link_flexible",
+                         *few_modes("two_link_flexible"), "--case", "tip_mass.mass=0.1",
+                         "--case", "tip_mass.mass=0.15", "--closed-loop", "--loop",
+                         "continuous", "--end-rest", "held", "--T", "1.5", "--N", "40",
+                         "--hold", "0.2", "--json", "--out", str(tmp_path))
+    assert code == 0, err
+    data = json.loads(out)
+    assert data["status"] == "ok" and data["end_rest"] == "held" and data["loop"] == "continuous"
+    assert [c["status"] for c in data["cases"]] == ["ok", "ok"]
+    assert [c["overrides"]["tip_mass.mass"] for c in data["cases"]] == [0.1, 0.15]
+
+
+def test_offset_and_case_together_are_one_sentence(capsys, tmp_path):
+    code, _, err = run(capsys, "optimize", "--offset", "0", "0", "0", "--case",
+                       "payload.mass=1", "--out", str(tmp_path / "x"))
+    assert code == 2 and "either as --offset or as --case" in err
+    assert "Traceback" not in err
+
+
+def test_no_controller_means_the_models_own_bundled_controller_file():
+    """build_ptp(model, None) designs the bundled controller file written for the model (the
+    paper's controller on the two-link arm would be refused), as the CLI does without
+    --controller."""
+    from flexarm.ptp import build_ptp
+    from flexarm.resources import controller_for
+
+    arm, ctrl, spec = build_ptp("two_link_flexible", None)
+    assert spec["name"] == controller_for("two_link_flexible") == "lqi_two_link"
+    assert ctrl.check_model(arm) is None
