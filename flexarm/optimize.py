@@ -686,8 +686,11 @@ class PTPProblem:
         at T is exactly its model's holding input (hard; its integrator has no static error
         left to wind out after T), and each pays ``objective.terminal`` times its energy
         left; on the paper's two payloads (N = 100, sampled loop, ``Objective(terminal=1e4,
-        twist_length=1.0)``, from the nominal design) the offset case then rings 9x (u),
-        11x (v) and 1.6x (phi) less than the nominal design tracked by the LQI.
+        twist_length=1.0)``, from the nominal design) the offset case then rings 5.9x (u),
+        18x (v) and 1.4x (phi) less than the nominal design tracked by the LQI. With more
+        than two models the held rows become nearly dependent (the responses are nearly
+        linear in the payload) and IPOPT stalls: use ``"nominal"`` there (the paper's five
+        payloads: 31 iterations, 148 s at N = 100).
         ``"all"``: every model must end at rest, held (hard constraints; IPOPT crawls on
         them: the integrator of each loop must be at its steady state at T, which only the
         plants' differences can steer).
@@ -1014,6 +1017,8 @@ class PTPProblem:
         options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6,
                    "ipopt.print_level": 5 if verbose else 0, "print_time": False,
                    "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
+        if self.closed_loop:
+            options["ipopt.mumps_pivtol"] = _MUMPS_PIVTOL
         if heavy:
             options.update(_pointwise_derivatives(opti, heavy))
         options.update(ipopt_options or {})
@@ -1262,6 +1267,16 @@ class _Residuals:
     constraint: ca.MX
     raw: ca.MX  # r(Z), unscaled
 
+
+#: MUMPS's pivot tolerance in the KKT factorisations of closed-loop designs (IPOPT's default
+#: 1e-6; "a larger number pivots for stability"). With the default, closed-loop robust
+#: designs over 3 to 5 payloads stalled at N = 50 and 100 (150 iterations, the barrier
+#: parameter at its floor, the Hessian regularised by up to 1e12 at every step) although
+#: their derivatives equal CasADi's AD (2e-19); with 1e-4 the paper's five payloads converge
+#: in 13 iterations, 37 s at N = 100. Open-loop problems keep the default: with 1e-4 the
+#: minimum-time chain of scripts/minimum_time_ptp.py ends at another optimum (T* = 0.53374
+#: s instead of 0.53442 s) whose replay misses the joint tolerance (1.5 mm against 1 mm).
+_MUMPS_PIVTOL = 1e-4
 
 #: IPOPT's options for a continuation from a nearby problem's solution: keep the guess (a
 #: small barrier parameter, IPOPT's warm-start initialisation) instead of pushing it back into

@@ -330,17 +330,18 @@ def bench_optimize_robust():
     from optimise_ptp import robust_design
 
     for k in (2, 5):
-        # as scripts/optimise_ptp.py --robust; 5 payloads stall (measured: 44-50 iterations
-        # without progress), so they are capped at 100 iterations
+        # 2: as scripts/optimise_ptp.py --robust (every LQI holding its payload at T); 5: the
+        # others pay for what is left to settle instead ("held" stalls on 5: its hard rows are
+        # nearly dependent), capped at 150 iterations
         r = robust_design(centred.trajectory, OFFSETS[:k],
-                          ipopt_options={"ipopt.max_iter": 100} if k > 2 else None)
+                          ipopt_options={"ipopt.max_iter": 150} if k > 2 else None,
+                          end_rest="held" if k == 2 else "nominal")
         s = r.summary
         worst = max(c["residual_tip"]["v"] for c in s.get("case_results", [])) \
             if s.get("case_results") else float("nan")
         row(f"closed-loop robust design, {k} payloads (IPOPT)", s["solve_s"], "s",
-            f"{s['nlp_iterations']} iterations, {s['status']}; target {60 if k == 2 else 180} s"
-            + ("" if k == 2 else " (capped at 100 iterations)"),
-            key=f"optimize_robust{k}_s")
+            f"{s['nlp_iterations']} iterations, {s['status']}, end_rest {s['end_rest']}; "
+            f"target {60 if k == 2 else 180} s", key=f"optimize_robust{k}_s")
         row(f"  worst replay residual v over the {k} payloads", worst, "m",
             key=f"optimize_robust{k}_residual_v_m")
         if k == 2 and r.verifications:

@@ -20,8 +20,8 @@ The paper's PTP (0, 0, 0.2 m) -> (90 deg, 60 deg, 0.6 m) in T seconds:
    weighted as 1 mrad = 1 mm, as the residual is reported) and 1e4 times the offset case's
    energy left at T minimised, each replayed in the same loop by CVODES; the report compares
    its residual on the offset payload with the centred design's tracked by the LQI there.
-   (Measured at N = 100, sampled loop: 19 iterations; the offset case rings 9x (u), 11x (v)
-   and 1.6x (phi) less than the centred design tracked by the LQI. Without the hold at T it
+   (Measured at N = 100, sampled loop: 9 iterations, 6 s; the offset case rings 5.9x (u),
+   18x (v) and 1.4x (phi) less than the centred design tracked by the LQI. Without the hold at T it
    rang 2.6-4x more: its LQI's output at T was not its holding input, and the integrator
    wound it there after T. ``--loop continuous`` with these weights is not measured.)
 
@@ -50,12 +50,14 @@ def _row(design, on, method, residual, peak_tau):
 
 
 def robust_design(centred, offsets, T=1.5, N=100, loop="sampled", progress=False,
-                  ipopt_options=None):
+                  ipopt_options=None, end_rest="held"):
     """One feedforward for the payloads at ``offsets`` (m in frame {4}), each under its own
-    LQI inside the NLP, each LQI holding its payload at T, started from ``centred`` (the
-    centred design's Trajectory); returns :func:`run_optimal_ptp`'s result."""
+    LQI inside the NLP, each LQI holding its payload at T (``end_rest="held"``; ``"nominal"``:
+    the cases after the first pay for what is left to settle, which converges for more than
+    two payloads where "held" stalls), started from ``centred`` (the centred design's
+    Trajectory); returns :func:`run_optimal_ptp`'s result."""
     return run_optimal_ptp(T=T, N=N, progress=progress, robust="mean", closed_loop=True,
-                           loop=loop, end_rest="held",
+                           loop=loop, end_rest=end_rest,
                            objective=Objective(terminal=1e4, twist_length=1.0),
                            warm_start=centred, ipopt_options=ipopt_options,
                            cases=[{"payload.offset": list(o)} for o in offsets])

@@ -20,7 +20,7 @@ def test_the_held_closed_loop_design_beats_the_nominal_design_on_the_offset_payl
     closed-loop design from it with every LQI holding its payload at T (end_rest="held").
     Its offset case's replay (CVODES, rtol = atol = 1e-10, the same sampled loop) must ring
     less in u, v and phi than the centred design tracked by the offset arm's LQI: measured
-    9.3x, 11x and 1.6x less (the default end_rest, 'nominal', rang 2.6x, 3.7x and 4.1x
+    5.9x, 18x and 1.4x less (the default end_rest, 'nominal', rang 2.6x, 3.7x and 4.1x
     MORE), so the comparison is strict, with no tolerance. The replay agreeing with the NLP is
     part of the status "ok"."""
     centred = run_optimal_ptp(T=1.5, N=100)

@@ -281,3 +281,27 @@ def test_run_optimal_ptp_refuses_a_bad_end_before_any_solve():
                       (dict(loop="digital", closed_loop=True), "loop one of 'sampled', 'continuous'")):
         with pytest.raises(FlexarmError, match=match):
             run_optimal_ptp(overrides={"payload.offset": [0.0, -0.05, 0.0]}, **kw)
+
+
+@pytest.mark.slow
+def test_four_payloads_in_closed_loop_converge():
+    """One feedforward for four payloads on a line (0, 1/4, 1/2 and 1 times the paper's
+    offset) on the one-mode arm, each under its own LQI inside the NLP (sampled, T / N = 30
+    ms), from the centred design: IPOPT must converge and every replay agree with the NLP
+    (status "ok"). With IPOPT's default MUMPS pivot tolerance (1e-6) this stopped at the
+    150-iteration cap (measured), its Hessian regularised at every step; with 1e-4 it
+    converges in 11 iterations (measured)."""
+    from flexarm.optimal_ptp import run_optimal_ptp
+
+    offset = np.array([-0.0707, -0.0707, 0.0])
+    kw = dict(overrides=ONE_MODE, T=1.5, N=50)
+    centred = run_optimal_ptp(**kw)
+    assert centred.summary["status"] == "ok", centred.summary["message"]
+    robust = run_optimal_ptp(**kw, robust="mean", closed_loop=True, end_rest="nominal",
+                             objective=Objective(terminal=1e4, twist_length=1.0),
+                             warm_start=centred.trajectory,
+                             ipopt_options={"ipopt.max_iter": 150},
+                             cases=[{"payload.offset": list(f * offset)}
+                                    for f in (0.0, 1.0, 0.5, 0.25)])
+    assert robust.summary["status"] == "ok", robust.summary["message"]
+    assert [c["status"] for c in robust.summary["case_results"]] == ["ok"] * 4
