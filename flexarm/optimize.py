@@ -839,7 +839,8 @@ class PTPProblem:
                 raise OptimizationError(
                     f"the feedback sampled at the input intervals (T / N = "
                     f"{1e3 * self.T / N:.3g} ms) is unstable on the linearisation at the target "
-                    f"(spectral radius {rho:.3g}); use more intervals.")
+                    f"(spectral radius {rho:.3g}); use more intervals, or the law at every "
+                    f"collocation point (loop='continuous', --loop continuous).")
         tau_max = np.asarray(limits.tau, float)
         bound = tau_max[:, None] @ np.ones((1, N))
         opti = ca.Opti()

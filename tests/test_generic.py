@@ -240,6 +240,12 @@ def test_a_closed_loop_robust_design_over_any_parameter_on_another_arm(capsys, t
     assert data["status"] == "ok" and data["end_rest"] == "held" and data["loop"] == "continuous"
     assert [c["status"] for c in data["cases"]] == ["ok", "ok"]
     assert [c["overrides"]["tip_mass.mass"] for c in data["cases"]] == [0.1, 0.15]
+    # its high-gain LQI sampled at T / N = 37.5 ms is unstable: refused, naming the way out
+    code, _, err = run(capsys, "optimize", "--model", "two_link_flexible",
+                       *few_modes("two_link_flexible"), "--case", "tip_mass.mass=0.1",
+                       "--case", "tip_mass.mass=0.15", "--closed-loop", "--T", "1.5", "--N",
+                       "40", "--out", str(tmp_path / "sampled"))
+    assert code == 2 and "unstable on the linearisation" in err and "--loop continuous" in err
 
 
 def test_offset_and_case_together_are_one_sentence(capsys, tmp_path):
