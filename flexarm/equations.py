@@ -108,12 +108,7 @@ class Equations:
         en = build_energies(chain, q, qd)
         T, V = en.kinetic, en.potential
         dT_dqd = ca.gradient(T, qd)
-        # M = d2T/dqd2 assembled from the velocities' Jacobians (T = sum 1/2 f^T W f, f
-        # linear in qd): equal to the Hessian of T to rounding, in 60 % of its operations
-        M = ca.SX.zeros(nq, nq)
-        for f, W in en.kinetic_terms:
-            A = ca.jacobian(f, qd)
-            M += A.T @ W @ A
+        M = ca.jacobian(dT_dqd, qd)
         M = 0.5 * (M + M.T)
         h = ca.jtimes(dT_dqd, q, qd) - ca.gradient(T, q)
         dV = ca.gradient(V, q)
