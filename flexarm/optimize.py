@@ -1274,9 +1274,10 @@ class _Residuals:
 #: designs over 3 to 5 payloads stalled at N = 50 and 100 (150 iterations, the barrier
 #: parameter at its floor, the Hessian regularised by up to 1e12 at every step) although
 #: their derivatives equal CasADi's AD (2e-19); with 1e-4 the paper's five payloads converge
-#: in 13 iterations, 37 s at N = 100. Open-loop problems keep the default: with 1e-4 the
-#: minimum-time chain of scripts/minimum_time_ptp.py ends at another optimum (T* = 0.53374
-#: s instead of 0.53442 s) whose replay misses the joint tolerance (1.5 mm against 1 mm).
+#: (end_rest "nominal") in 31 iterations, 148 s at N = 100. Open-loop problems keep the
+#: default: with 1e-4 the minimum-time chain of scripts/minimum_time_ptp.py ends at another
+#: optimum (T* = 0.53374 s instead of 0.53442 s) whose replay misses the joint tolerance
+#: (1.5 mm against 1 mm).
 _MUMPS_PIVTOL = 1e-4
 
 #: IPOPT's options for a continuation from a nearby problem's solution: keep the guess (a
