@@ -300,6 +300,7 @@ def cmd_optimize(args):
     from .io import RunLock, ensure_dir, remove_stale_temporaries
     from .optimal_ptp import run_optimal_ptp, write_results
     from .optimize import END_RESTS, LOOPS, Limits
+    from .spec import read_model_file
 
     overrides = _overrides(args)
     if args.robust not in ("mean", "worst"):
@@ -347,8 +348,6 @@ def cmd_optimize(args):
         raise FlexarmError("a free horizon (--T free) needs a time weight, e.g. --objective time=1.")
     limits = Limits()
     if args.tau_max is not None or args.rate_max is not None:
-        from .spec import read_model_file
-
         _, clean, _ = read_model_file(args.model, overrides)
         nj = len(clean["joints"]["names"])
         for name, key in (("tau", "tau_max"), ("rate", "rate_max")):
@@ -359,8 +358,10 @@ def cmd_optimize(args):
         limits.tip = _positive_list([args.tip_max], "--tip-max", 1)[0]
     if not (np.isfinite(args.hold) and args.hold > 0):
         raise FlexarmError(f"--hold must be a positive number of seconds, got {args.hold}.")
+    _resolve_controller(args)  # reads the model file with the overrides: bad ones fail here
+    for case in cases or []:  # and each case's, before any folder exists
+        read_model_file(args.model, {**overrides, **case})
     out = ensure_dir(args.out)  # before the long solve: an unwritable folder fails now
-    _resolve_controller(args)
     with RunLock(out, "optimisation").acquire(wait=args.wait):
         remove_stale_temporaries(out)  # the lock holder's to remove: no other run writes here
         result = run_optimal_ptp(args.model, args.controller, overrides, T=T, N=args.N,

@@ -255,6 +255,18 @@ def test_offset_and_case_together_are_one_sentence(capsys, tmp_path):
     assert "Traceback" not in err
 
 
+@pytest.mark.parametrize("case,needle", [("nokey.x=1", "unknown override key 'nokey.x'"),
+                                         ("payload.mass=-1", "'payload.mass' must be a "
+                                                             "non-negative number")])
+def test_a_bad_case_is_one_sentence_and_leaves_no_folder(capsys, tmp_path, case, needle):
+    """Each --case is checked against the model file before the output folder is made."""
+    out = tmp_path / "new" / "opt"
+    code, _, err = run(capsys, "optimize", "--case", case, "--case", "payload.mass=1",
+                       "--N", "10", "--out", str(out))
+    assert code == 2 and needle in err and "Traceback" not in err
+    assert not (tmp_path / "new").exists()
+
+
 def test_no_controller_means_the_models_own_bundled_controller_file():
     """build_ptp(model, None) designs the bundled controller file written for the model (the
     paper's controller on the two-link arm would be refused), as the CLI does without
