@@ -31,6 +31,9 @@ class Energies:
     gravity: ca.SX  # gravity potential alone
     flexible_index: list  # indices of the modal coordinates in q
     damping_ratio: list  # structural beta (s) of each modal coordinate
+    # T = sum of 1/2 f^T W f over these (f, W): velocities f linear in qd, so that
+    # M = sum A^T W A with A = df/dqd (no second derivative of T)
+    kinetic_terms: list
 
 
 def _vee_skew(W):
@@ -76,13 +79,17 @@ def _local_body(frame, motion, q, qd, mass, point, inertia, about_point):
     omega = _vee_skew(C.T @ Rd)
     I = ca.diag(ca.vertcat(*inertia))
     v_origin = motion.velocity(rho, rhod)
+    Z, I3 = ca.SX(3, 3), ca.SX.eye(3)
     if about_point:
         vc = v_origin + Rd @ c
         kinetic = 0.5 * mass * ca.dot(vc, vc) + 0.5 * ca.mtimes([omega.T, I, omega])
+        term = (ca.vertcat(vc, omega), ca.blockcat([[mass * I3, Z], [Z, I]]))
     else:
         kinetic = (0.5 * mass * ca.dot(v_origin, v_origin) + mass * ca.dot(v_origin, Rd @ c)
                    + 0.5 * ca.mtimes([omega.T, I, omega]))
-    return kinetic, mass * motion.height(rho + C @ c)
+        term = (ca.vertcat(v_origin, Rd @ c, omega),
+                ca.blockcat([[mass * I3, mass * I3, Z], [mass * I3, Z, Z], [Z, Z, I]]))
+    return kinetic, mass * motion.height(rho + C @ c), term
 
 
 def _segment_energies(chain, q, qd, motion, link, seg):
@@ -100,7 +107,9 @@ def _segment_energies(chain, q, qd, motion, link, seg):
     xi_nodes, weights = gauss_legendre(n_nodes)
     delta = ca.SX.sym("delta")
     identity = ca.SX.eye(4)
-    kinetic, gravity = 0, 0
+    kinetic, gravity, terms = 0, 0, []
+    # tr(Rd S Rd^T) = vec(Rd)^T (S kron I3) vec(Rd)
+    weight = ca.diagcat(rho * A * ca.SX.eye(3), ca.kron(rho * S, ca.SX.eye(3)))
     if seg.part == "outside":
         s_material = qd[link.index]
     elif seg.part == "inside":
@@ -118,7 +127,8 @@ def _segment_energies(chain, q, qd, motion, link, seg):
         dm = w * length  # quadrature weight in metres
         kinetic += 0.5 * dm * (rho * A * ca.dot(v, v) + rho * ca.trace(Rd @ S @ Rd.T))
         gravity += dm * rho * A * chain.gravity * motion.height(p)
-    return kinetic, gravity
+        terms.append((ca.vertcat(v, ca.vec(Rd)), dm * weight))
+    return kinetic, gravity, terms
 
 
 def _segment_strain(q, link, seg, length):
@@ -170,21 +180,24 @@ def build_energies(chain, q, qd):
     """Kinetic, strain and gravity energies of every part of the chain (eqs. 22-26)."""
     g = chain.gravity
     kinetic, gravity, strain = 0, 0, 0
-    flexible_index, beta = [], []
+    flexible_index, beta, terms = [], [], []
     identity = ca.SX.eye(4)
     motions = [_FrameMotion(base, q, qd) for base, _ in chain.link_frames(q)]
     for motion, link in zip(motions, chain.links):
         if not link.flexible:
             local = chain.distal_frame(q, identity, link) if link.prismatic else identity
             if link.has_body:
-                k, h = _local_body(local, motion, q, qd, link.mass, link.com, link.inertia, False)
+                k, h, term = _local_body(local, motion, q, qd, link.mass, link.com, link.inertia,
+                                         False)
                 kinetic += k
                 gravity += g * h
+                terms.append(term)
             continue
         for seg in link.segments:
-            k, gr = _segment_energies(chain, q, qd, motion, link, seg)
+            k, gr, seg_terms = _segment_energies(chain, q, qd, motion, link, seg)
             kinetic += k
             gravity += gr
+            terms += seg_terms
             if seg.flexible and seg.n:
                 strain += _segment_strain(q, link, seg, chain.segment_length(q, link, seg))
                 flexible_index += list(range(seg.offset, seg.offset + seg.n))
@@ -194,9 +207,12 @@ def build_energies(chain, q, qd):
         local = (chain.distal_frame(q, identity, link) if body.at == "tip"
                  else chain.inner_frame(q, identity, link))
         inertia = (0.0, 0.0, 0.0) if body.inertia is None else body.inertia
-        k, h = _local_body(local, motions[body.link], q, qd, body.mass, body.offset, inertia, True)
+        k, h, term = _local_body(local, motions[body.link], q, qd, body.mass, body.offset,
+                                 inertia, True)
         kinetic += k
         gravity += g * h
+        terms.append(term)
     for j, joint in enumerate(chain.joints):
         kinetic += 0.5 * joint.drive_inertia * qd[j] ** 2
-    return Energies(kinetic, gravity + strain, strain, gravity, flexible_index, beta)
+        terms.append((qd[j], ca.SX(joint.drive_inertia)))
+    return Energies(kinetic, gravity + strain, strain, gravity, flexible_index, beta, terms)

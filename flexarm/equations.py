@@ -19,6 +19,19 @@ differentiating through the solve) and compiled beside the ODE. Every M^-1 is a 
 LDL^T solve (M is symmetric positive definite), accurate to about 1e-13 where CasADi's
 expanded solve gave 2e-10 on the paper's arm.
 
+The explicit accelerations (the ODE CVODES integrates in simulations, sweeps and replays,
+and the multiple-shooting transcription's intervals) solve with M
+assembled from the velocities' Jacobians instead: T is a sum of quadratic forms
+1/2 f_k^T W_k f_k of velocities linear in qd (material points, section rotation rates,
+bodies, drives; ``flexarm.energies.Energies.kinetic_terms``), so M = sum A_k^T W_k A_k
+with A_k = df_k/dqd. It equals the Hessian of T to rounding in half its operations (the
+paper's ODE 24.7k -> 19.0k instructions, 27 coordinates 262k -> 133k). The implicit
+residual (IDAS and the collocation NLPs), the linearisations the controllers are designed
+on and ``mass_matrix`` keep the Hessian: the collocation's per-point derivatives are no
+smaller when assembled (Hessian 439k against 430k instructions), and IPOPT's path on the
+robust designs moves with rounding, so those NLPs and the designed gains stay the same to
+the bit.
+
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
 mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural
 damping, inputs) exact and the velocity terms left out, costs 20 us instead of 300 us, and
@@ -89,7 +102,8 @@ class Equations:
     specs : dict
         For each name of ``parametric``: (inputs, outputs, input names, output names) without p.
     symbols : dict
-        The SX symbols (q, qd, qdd, tau, p) and expressions (T, V, M, rhs, qdd_expr).
+        The SX symbols (q, qd, qdd, tau, p) and expressions (T, V, M the Hessian of T,
+        M_ode the assembled one the ODE solves with, rhs, qdd_expr).
 
     Notes
     -----
@@ -125,7 +139,14 @@ class Equations:
             for k, i in enumerate(fi):
                 Q[i] = Q[i] + damp[k]
         rhs = Q - h - dV
-        acc = _spd_solve(M, rhs)
+        # the explicit accelerations (the integrators' ODE) solve with M assembled as
+        # sum A^T W A (module notes): the Hessian of T to rounding, in half its operations
+        M_ode = ca.SX.zeros(nq, nq)
+        for f, W in en.kinetic_terms:
+            A = ca.jacobian(f, qd)
+            M_ode += A.T @ W @ A
+        M_ode = 0.5 * (M_ode + M_ode.T)
+        acc = _spd_solve(M_ode, rhs)
         x = ca.vertcat(q, qd)
         self.specs = {
             "mass_matrix": ([q], [M], ["q"], ["M"]),
@@ -142,8 +163,8 @@ class Equations:
         self.parametric = {
             key: ca.Function(key, ins + [p], outs, names_in + ["p"], names_out)
             for key, (ins, outs, names_in, names_out) in self.specs.items()}
-        self.symbols = dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, rhs=rhs,
-                            qdd_expr=acc)
+        self.symbols = dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, M_ode=M_ode,
+                            rhs=rhs, qdd_expr=acc)
         self.name = chain.name
         self.nq, self.ntau = nq, nj
         self.flexible_index = list(fi)
@@ -174,7 +195,7 @@ class Equations:
     def _state_jacobian(self):
         """SX (A, B) = d(xdot)/dx, d(xdot)/dtau of the ODE, from the residual (module notes)."""
         s = self.symbols
-        q, qd, qdd, tau, M, rhs = s["q"], s["qd"], s["qdd"], s["tau"], s["M"], s["rhs"]
+        q, qd, qdd, tau, M, rhs = s["q"], s["qd"], s["qdd"], s["tau"], s["M_ode"], s["rhs"]
         n, nj = self.nq, self.ntau
         acc = s["qdd_expr"]
         x = ca.vertcat(q, qd)
@@ -188,7 +209,7 @@ class Equations:
         the applied forces' rates (damping, inputs) exact, the velocity terms h(q, qd) and
         dM/dq left out. A Newton matrix for the integrators, not a derivative."""
         s = self.symbols
-        q, qd, tau, M = s["q"], s["qd"], s["tau"], s["M"]
+        q, qd, tau, M = s["q"], s["qd"], s["tau"], s["M_ode"]
         Q, dV = self._forces
         n, nj = self.nq, self.ntau
         drx = ca.horzcat(ca.jacobian(dV - Q, q), -ca.jacobian(Q, qd))

@@ -197,3 +197,24 @@ def test_accelerations_equal_a_pivoted_lu_solve_on_every_bundled_model(name, rng
         for f in (eq.ode(compiled=False), fast):
             qdd = np.array(f(x, u, p)).ravel()[n:]
             assert np.abs(qdd - ref).max() < 1e-11 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("name", sorted(__import__("flexarm.resources", fromlist=["x"])
+                                        .bundled_files("models")))
+def test_the_assembled_mass_matrix_is_the_hessian_of_the_kinetic_energy(name, rng):
+    """The ODE's M_ode is assembled as sum A^T W A from the velocities' Jacobians
+    (energies.kinetic_terms); the oracle is d2T/dqd2 of the same kinetic energy by CasADi's
+    AD (the M of the implicit residual), on random states of every bundled model: equal to
+    1e-12 of M's largest entry (measured below 1e-15: the two differ only in rounding, while
+    leaving out any one term changes M by 5e-7 of its largest entry or more, measured on
+    every bundled model). The accelerations built on it are checked against a pivoted LU of
+    the Hessian's M above."""
+    import casadi as ca
+
+    model = load_model(name)
+    s = model.equations.symbols
+    both = ca.Function("both", [s["q"], s["p"]], [s["M_ode"], s["M"]])
+    for _ in range(5):
+        x, _ = random_state(model, rng)
+        M, H = (np.array(v) for v in both(x[:model.nq], model.dynamics.parameter_values))
+        assert np.abs(M - H).max() < 1e-12 * np.abs(H).max()
