@@ -20,11 +20,11 @@ LDL^T solve (M is symmetric positive definite), accurate to about 1e-13 where Ca
 expanded solve gave 2e-10 on the paper's arm.
 
 The explicit accelerations (the ODE CVODES integrates in simulations, sweeps and replays,
-and the multiple-shooting transcription's intervals) solve with M
-assembled from the velocities' Jacobians instead: T is a sum of quadratic forms
-1/2 f_k^T W_k f_k of velocities linear in qd (material points, section rotation rates,
-bodies, drives; ``flexarm.energies.Energies.kinetic_terms``), so M = sum A_k^T W_k A_k
-with A_k = df_k/dqd. It equals the Hessian of T to rounding in half its operations (the
+and the multiple-shooting transcription's intervals) solve with M assembled from the
+velocities' Jacobians instead: T is a sum of quadratic forms 1/2 f_k^T W_k f_k of
+velocities linear in qd (material points, section rotation rates, bodies, drives;
+``flexarm.energies.Energies.kinetic_terms``), so M = sum A_k^T W_k A_k with
+A_k = df_k/dqd. It equals the Hessian of T to rounding in half its operations (the
 paper's ODE 24.7k -> 19.0k instructions, 27 coordinates 262k -> 133k). The implicit
 residual (IDAS and the collocation NLPs), the linearisations the controllers are designed
 on and ``mass_matrix`` keep the Hessian: the collocation's per-point derivatives are no
