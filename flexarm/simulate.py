@@ -39,7 +39,7 @@ from .outputs import Outputs, tip_deformation
 from .references import Reference, trajectory_reference
 
 __all__ = ["simulate", "SimulationResult", "tip_deformation", "DRIVE_TIME_CONSTANT",
-           "DEFAULT_JACOBIAN"]
+           "DEFAULT_JACOBIAN", "METHODS"]
 
 CHUNK_S = 0.5  # the stroke is checked between chunks of this length
 DRIVE_TIME_CONSTANT = 1e-3  # s: a rate-limited drive's current loop (continuous laws)
@@ -49,6 +49,8 @@ MAX_OUTPUT_SAMPLES = 2e6  # each output sample is an integrator output point (1.
 # the Jacobian (M, stiffness, damping; 20 us) converges as well as the exact one (300 us, as
 # costly as differences of the compiled ODE) and halves the run.
 DEFAULT_JACOBIAN = {"cvodes": "stiff", "idas": "stiff"}
+#: CVODES's multistep methods (``simulate(method=...)``); IDAS has BDF only
+METHODS = ("bdf", "adams")
 MAX_LAW_CALLS = 1e6  # a sampled law's calls (each a CVODES restart: about 1 ms on this arm)
 
 
@@ -350,7 +352,7 @@ def _column(expr, n, what, against):
 # ---------------------------------------------------------------- the one entry point
 def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=None,
              limits=None, integrator="cvodes", rtol=1e-6, atol=1e-8, qd0=None,
-             max_steps=200000, noise=None, seed=0, outputs=None, jacobian=None):
+             max_steps=200000, noise=None, seed=0, outputs=None, jacobian=None, method=None):
     """Simulate the full nonlinear model: open loop, closed loop or tracking.
 
     Parameters
@@ -382,6 +384,13 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         the exact Jacobian, or forward differences of the compiled code. It changes how
         the Newton iterations converge, not the answer (the error test is the same).
         Default ``DEFAULT_JACOBIAN[integrator]`` ("stiff", the fastest measured).
+    method : {"bdf", "adams"}, optional
+        CVODES's multistep method (IDAS has BDF only). Default: Adams-Moulton when no
+        modal coordinate is damped (``structural_damping`` 0 on every flexible link with
+        modes), BDF otherwise. Undamped modes are oscillators, not stiff, and BDF's orders
+        above two are unstable near the imaginary axis: on the paper's undamped PTP Adams
+        takes 128k steps and 1.3 s where BDF takes 188k and 2.3 s; with damped modes BDF
+        takes half Adams's steps (5641 against 11908). Both meet the same error test.
     rtol, atol : float
         The integrator's relative and absolute tolerances.
     qd0 : array_like, optional
@@ -464,16 +473,35 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
     if jacobian not in JACOBIANS:
         raise SimulationError(f"jacobian must be one of {', '.join(JACOBIANS)}, not "
                               f"{jacobian!r}.")
+    if method is None:
+        method = "bdf" if integrator == "idas" else _default_method(model)
+    if method not in METHODS:
+        raise SimulationError(f"method must be one of {', '.join(METHODS)}, not {method!r}.")
+    if method != "bdf" and integrator != "cvodes":
+        raise SimulationError(f"IDAS integrates with BDF only; method={method!r} needs "
+                              "integrator='cvodes'.")
     loop = _Loop(model, controller, ff, lim, integrator, jacobian)
     opts = {"abstol": atol, "reltol": rtol, "max_num_steps": int(max_steps)}
+    if integrator == "cvodes":
+        opts["linear_multistep_method"] = method
     times = np.round(np.arange(0.0, tf + 0.5 * dt, dt) / dt) * dt
     times = times[times <= tf + 1e-12]
     run = _run_sampled if sampled else _run_continuous
     t_start = time.perf_counter()
     t, X, u_cmd, u_app, status, message, stats = run(loop, q0, qd0, times, opts, noise, seed)
     wall = time.perf_counter() - t_start
+    stats["method"] = method
     return _result(model, loop, controller, ff, lim, t, X, u_cmd, u_app, status, message, stats,
                    wall, q0, tf, dt, rtol, atol, integrator, outputs, sensor_fun)
+
+
+def _default_method(model):
+    """CVODES's method for ``model`` (see :func:`simulate`): Adams when it has modal
+    coordinates and none of them is damped, BDF otherwise."""
+    damping = [model.parameters[link.name]["structural_damping_s"]
+               for link in model.chain.links
+               if link.flexible and any(seg.flexible and seg.n for seg in link.segments)]
+    return "adams" if damping and not any(damping) else "bdf"
 
 
 # ---------------------------------------------------------------- continuous loops

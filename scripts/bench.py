@@ -233,11 +233,15 @@ def bench_ptp(repeat):
                     f"{st['njevals']} Jacobians ({st['jacobian_s']:.3f} s), status {res.status}",
                     key=f"ptp_{label}_{integ}" + ("" if default else f"_{jac}"))
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
-    res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
-    st = res.stats
-    row("PTP centred, CVODES, link3.structural_damping = 0", res.wall_s, "s",
-        f"{st['nsteps']} steps, {st['njevals']} Jacobians ({st['jacobian_s']:.2f} s), status "
-        f"{res.status}", key="ptp_centred_undamped_cvodes")
+    for method in (None, "bdf"):  # the default (Adams for undamped modes), and BDF
+        res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
+                       method=method)
+        st = res.stats
+        row(f"PTP centred, CVODES, link3.structural_damping = 0, {st['method']}"
+            + (" (default)" if method is None else ""), res.wall_s, "s",
+            f"{st['nsteps']} steps, {st['njevals']} Jacobians ({st['jacobian_s']:.2f} s), "
+            f"status {res.status}",
+            key="ptp_centred_undamped_cvodes" + ("" if method is None else f"_{method}"))
     bench_controllers(repeat)
 
 

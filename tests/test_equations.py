@@ -218,3 +218,37 @@ def test_the_assembled_mass_matrix_is_the_hessian_of_the_kinetic_energy(name, rn
         x, _ = random_state(model, rng)
         M, H = (np.array(v) for v in both(x[:model.nq], model.dynamics.parameter_values))
         assert np.abs(M - H).max() < 1e-12 * np.abs(H).max()
+
+
+UNDAMPED = {"link3.structural_damping": 0.0}
+
+
+def test_undamped_modes_integrate_with_adams_and_agree_with_bdf():
+    """Without structural damping simulate's default method is Adams (its docstring: the
+    paper's undamped PTP 1.3 s against BDF's 2.3 s), with damping BDF. The oracle is the
+    other method family on the same run at tight tolerances: 0.3 s of the undamped paper
+    PTP with Adams and with BDF agree to 1e-5 of each tip field's peak (measured 1e-9 in u
+    and v and 1.8e-6 in phi, the twist ringing at 4.3 kHz, at rtol 1e-9), and each run
+    records the method it used."""
+    from flexarm.ptp import build_ptp
+
+    model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", UNDAMPED)
+    auto, bdf = (simulate(model, spec["start"], 0.3, 0.005, controller=ctrl, rtol=1e-9,
+                          atol=1e-11, method=m) for m in (None, "bdf"))
+    assert auto.stats["method"] == "adams" and bdf.stats["method"] == "bdf"
+    assert auto.status == bdf.status == "ok"
+    for key in ("u", "v", "phi"):
+        a = bdf.tip[key]
+        assert np.abs(auto.tip[key] - a).max() < 1e-5 * np.abs(a).max()
+    damped, _, spec = build_ptp("spherical_rrp", "lqi_paper")
+    assert simulate(damped, spec["start"], 0.01, 0.005).stats["method"] == "bdf"
+    assert simulate(model, spec["start"], 0.01, 0.005, integrator="idas").stats["method"] \
+        == "bdf"
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"method": "rk4"}, "method must be one of bdf, adams, not 'rk4'"),
+    ({"method": "adams", "integrator": "idas"}, "IDAS integrates with BDF only")])
+def test_a_bad_method_is_one_sentence(arm, kwargs, needle):
+    with pytest.raises(SimulationError, match=needle):
+        simulate(arm, [0.0, 0.0, 0.4], 0.1, 0.01, **kwargs)
