@@ -13,7 +13,7 @@ Rows:
   wall time and the growth exponents in the number of coordinates.
 - ptp: the paper's 5-s PTP (centred, offset) with CVODES and IDAS at rtol 1e-6, each with
   both Newton matrices (steps, Newton iterations, failures, Jacobian evaluations), and
-  undamped.
+  undamped (with the default method, Adams there, and with BDF).
 - sweep: 8 and 64 cases on 1 and 2 workers (the speed-up from the 64), and the machine's own
   ceiling (a pool of pure-Python work); sweep1000: 1,000 cases (payload offset x mass) on 2
   workers (minutes).
@@ -234,11 +234,14 @@ def bench_ptp(repeat):
                     key=f"ptp_{label}_{integ}" + ("" if default else f"_{jac}"))
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
     for method in (None, "bdf"):  # the default (Adams for undamped modes), and BDF
-        res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
-                       method=method)
+        walls = []
+        for _ in range(repeat):
+            res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
+                           method=method)
+            walls.append(res.wall_s)
         st = res.stats
         row(f"PTP centred, CVODES, link3.structural_damping = 0, {st['method']}"
-            + (" (default)" if method is None else ""), res.wall_s, "s",
+            + (" (default)" if method is None else ""), statistics.median(walls), "s",
             f"{st['nsteps']} steps, {st['njevals']} Jacobians ({st['jacobian_s']:.2f} s), "
             f"status {res.status}",
             key="ptp_centred_undamped_cvodes" + ("" if method is None else f"_{method}"))
