@@ -389,7 +389,7 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         modal coordinate is damped (``structural_damping`` 0 on every flexible link with
         modes), BDF otherwise. Undamped modes are oscillators, not stiff, and BDF's orders
         above two are unstable near the imaginary axis: on the paper's undamped PTP Adams
-        takes 128k steps and 1.3 s where BDF takes 188k and 2.3 s; with damped modes BDF
+        takes 128k steps and 1.4 s where BDF takes 188k and 2.1 s; with damped modes BDF
         takes half Adams's steps (5641 against 11908). Both meet the same error test.
     rtol, atol : float
         The integrator's relative and absolute tolerances.

@@ -225,7 +225,7 @@ UNDAMPED = {"link3.structural_damping": 0.0}
 
 def test_undamped_modes_integrate_with_adams_and_agree_with_bdf():
     """Without structural damping simulate's default method is Adams (its docstring: the
-    paper's undamped PTP 1.3 s against BDF's 2.3 s), with damping BDF. The oracle is the
+    paper's undamped PTP 1.4 s against BDF's 2.1 s), with damping BDF. The oracle is the
     other method family on the same run at tight tolerances: 0.3 s of the undamped paper
     PTP with Adams and with BDF agree to 1e-5 of each tip field's peak (measured 1e-9 in u
     and v and 1.8e-6 in phi, the twist ringing at 4.3 kHz, at rtol 1e-9), and each run
