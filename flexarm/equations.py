@@ -19,18 +19,18 @@ differentiating through the solve) and compiled beside the ODE. Every M^-1 is a 
 LDL^T solve (M is symmetric positive definite), accurate to about 1e-13 where CasADi's
 expanded solve gave 2e-10 on the paper's arm.
 
-The explicit accelerations (the ODE CVODES integrates in simulations, sweeps and replays,
-and the multiple-shooting transcription's intervals) solve with M assembled from the
-velocities' Jacobians instead: T is a sum of quadratic forms 1/2 f_k^T W_k f_k of
-velocities linear in qd (material points, section rotation rates, bodies, drives;
-``flexarm.energies.Energies.kinetic_terms``), so M = sum A_k^T W_k A_k with
-A_k = df_k/dqd. It equals the Hessian of T to rounding in half its operations (the
+The ODE (``ode``: what CVODES integrates in simulations, sweeps and replays, with its
+Newton matrices, and what the multiple-shooting transcription's collocation integrator
+steps) solves with M assembled from the velocities' Jacobians instead: T is a sum of
+quadratic forms 1/2 f_k^T W_k f_k of velocities linear in qd (material points, section
+rotation rates, bodies, drives; ``flexarm.energies.Energies.kinetic_terms``), so
+M = sum A_k^T W_k A_k with A_k = df_k/dqd. It equals the Hessian of T to rounding in half its operations (the
 paper's ODE 24.7k -> 19.0k instructions, 27 coordinates 262k -> 133k). The implicit
-residual (IDAS and the collocation NLPs), the linearisations the controllers are designed
-on and ``mass_matrix`` keep the Hessian: the collocation's per-point derivatives are no
-smaller when assembled (Hessian 439k against 430k instructions), and IPOPT's path on the
-robust designs moves with rounding, so those NLPs and the designed gains stay the same to
-the bit.
+residual (IDAS and the direct-collocation NLPs), the linearisations the controllers are
+designed on (outputs included), ``explicit`` and ``mass_matrix`` keep the Hessian: the
+collocation's per-point derivatives are no smaller when assembled (Hessian 439k against
+430k instructions), and IPOPT's path on the robust designs moves with rounding, so those
+NLPs and the designed gains stay the same to the bit.
 
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
 mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural
@@ -103,7 +103,8 @@ class Equations:
         For each name of ``parametric``: (inputs, outputs, input names, output names) without p.
     symbols : dict
         The SX symbols (q, qd, qdd, tau, p) and expressions (T, V, M the Hessian of T,
-        M_ode the assembled one the ODE solves with, rhs, qdd_expr).
+        rhs, qdd_expr = M^-1 rhs, and M_ode, qdd_ode: the assembled mass matrix and the
+        accelerations of the ODE, equal to M and qdd_expr to rounding).
 
     Notes
     -----
@@ -139,20 +140,21 @@ class Equations:
             for k, i in enumerate(fi):
                 Q[i] = Q[i] + damp[k]
         rhs = Q - h - dV
-        # the explicit accelerations (the integrators' ODE) solve with M assembled as
-        # sum A^T W A (module notes): the Hessian of T to rounding, in half its operations
+        acc = _spd_solve(M, rhs)
+        # the ODE (the integrators' hot loop) solves with M assembled as sum A^T W A
+        # (module notes): the Hessian of T to rounding, in half its operations
         M_ode = ca.SX.zeros(nq, nq)
         for f, W in en.kinetic_terms:
             A = ca.jacobian(f, qd)
             M_ode += A.T @ W @ A
         M_ode = 0.5 * (M_ode + M_ode.T)
-        acc = _spd_solve(M_ode, rhs)
+        acc_ode = _spd_solve(M_ode, rhs)
         x = ca.vertcat(q, qd)
         self.specs = {
             "mass_matrix": ([q], [M], ["q"], ["M"]),
             "bias": ([q, qd, tau], [rhs], ["q", "qd", "tau"], ["rhs"]),
             "explicit": ([q, qd, tau], [acc], ["q", "qd", "tau"], ["qdd"]),
-            "ode": ([x, tau], [ca.vertcat(qd, acc)], ["x", "tau"], ["xdot"]),
+            "ode": ([x, tau], [ca.vertcat(qd, acc_ode)], ["x", "tau"], ["xdot"]),
             "implicit": ([q, qd, qdd, tau], [M @ qdd - rhs], ["q", "qd", "qdd", "tau"],
                          ["residual"]),
             "energy": ([q, qd], [T, V, en.strain, en.potential - en.strain], ["q", "qd"],
@@ -164,7 +166,7 @@ class Equations:
             key: ca.Function(key, ins + [p], outs, names_in + ["p"], names_out)
             for key, (ins, outs, names_in, names_out) in self.specs.items()}
         self.symbols = dict(q=q, qd=qd, tau=tau, qdd=qdd, p=p, T=T, V=V, M=M, M_ode=M_ode,
-                            rhs=rhs, qdd_expr=acc)
+                            rhs=rhs, qdd_expr=acc, qdd_ode=acc_ode)
         self.name = chain.name
         self.nq, self.ntau = nq, nj
         self.flexible_index = list(fi)
@@ -197,7 +199,7 @@ class Equations:
         s = self.symbols
         q, qd, qdd, tau, M, rhs = s["q"], s["qd"], s["qdd"], s["tau"], s["M_ode"], s["rhs"]
         n, nj = self.nq, self.ntau
-        acc = s["qdd_expr"]
+        acc = s["qdd_ode"]
         x = ca.vertcat(q, qd)
         drx = ca.substitute(ca.jacobian(M @ qdd - rhs, x), qdd, acc)
         A = ca.vertcat(ca.horzcat(ca.SX(n, n), ca.SX.eye(n)), -_spd_solve(M, drx))
@@ -246,7 +248,7 @@ class Equations:
     def _compiled_ode(self, jacobian):
         s = self.symbols
         x = ca.vertcat(s["q"], s["qd"])
-        xdot = ca.vertcat(s["qd"], s["qdd_expr"])
+        xdot = ca.vertcat(s["qd"], s["qdd_ode"])
         name = f"{self.name}_ode"
         fun = ca.Function(name, [x, s["tau"], s["p"]], [xdot], ["x", "tau", "p"], ["xdot"],
                           {"cse": True})

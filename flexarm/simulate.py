@@ -2,7 +2,7 @@
 
 The state is [q; qd; xc; tau_d] with xc the controller's own states and tau_d the drives'
 outputs (only when they are rate limited). A continuous law is part of the ODE that CVODES
-(BDF, Newton) or IDAS (the implicit DAE M(q) qdd - rhs = 0, qdd algebraic) integrates, with
+(BDF, or Adams when no mode is damped; Newton) or IDAS (the implicit DAE M(q) qdd - rhs = 0, qdd algebraic) integrates, with
 no Python call per step. A sampled law (``controller.sample_time``, or a Python callable) is
 evaluated every sample and held (zero-order hold), its states advanced by forward Euler (an
 observer's instead integrated with the plant, its measurement held), and the plant
@@ -385,12 +385,14 @@ def simulate(model, q0, tf, dt, controller=None, reference=None, feedforward=Non
         the Newton iterations converge, not the answer (the error test is the same).
         Default ``DEFAULT_JACOBIAN[integrator]`` ("stiff", the fastest measured).
     method : {"bdf", "adams"}, optional
-        CVODES's multistep method (IDAS has BDF only). Default: Adams-Moulton when no
-        modal coordinate is damped (``structural_damping`` 0 on every flexible link with
-        modes), BDF otherwise. Undamped modes are oscillators, not stiff, and BDF's orders
-        above two are unstable near the imaginary axis: on the paper's undamped PTP Adams
-        takes 128k steps and 1.4 s where BDF takes 188k and 2.1 s; with damped modes BDF
-        takes half Adams's steps (5641 against 11908). Both meet the same error test.
+        CVODES's multistep method (IDAS has BDF only). Default: Adams-Moulton when the
+        model has modal coordinates and none is damped (``structural_damping`` 0 on every
+        flexible link with modes), BDF otherwise. Undamped modes are oscillators, not
+        stiff, and BDF's orders above two are unstable near the imaginary axis: on the
+        paper's undamped PTP Adams takes 128k steps and 1.4 s where BDF takes 188k and
+        2.1 s. With damped modes BDF stays the default: on the paper's PTP Adams takes
+        11908 steps against BDF's 5641 (on two bundled arms Adams is faster there, on the
+        three others up to 3.7x slower). Both meet the same error test.
     rtol, atol : float
         The integrator's relative and absolute tolerances.
     qd0 : array_like, optional

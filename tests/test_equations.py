@@ -236,6 +236,8 @@ def test_undamped_modes_integrate_with_adams_and_agree_with_bdf():
     auto, bdf = (simulate(model, spec["start"], 0.3, 0.005, controller=ctrl, rtol=1e-9,
                           atol=1e-11, method=m) for m in (None, "bdf"))
     assert auto.stats["method"] == "adams" and bdf.stats["method"] == "bdf"
+    # the option reached CVODES: Adams steps differently (measured 12083 against 15961)
+    assert auto.stats["nsteps"] < 0.9 * bdf.stats["nsteps"]
     assert auto.status == bdf.status == "ok"
     for key in ("u", "v", "phi"):
         a = bdf.tip[key]
