@@ -320,15 +320,18 @@ class _Loop:
         else:
             td_dot, u = ca.MX.zeros(0), u_sat
         xc_dot = state(u)
-        xdot = self.model.equations.ode(jacobian=self.jacobian)(x, u, self.p)
+        eq = self.model.equations
+        if self.integrator == "cvodes":
+            xdot = eq.ode(jacobian=self.jacobian)(x, u, self.p)
+        else:  # IDAS's start values from its own residual's M (the ODE's differs by rounding)
+            xdot = ca.vertcat(x[n:], eq.parametric["explicit"](x[:n], x[n:], u, self.p))
         explicit = ca.vertcat(xdot, xc_dot, td_dot)
         post = ca.Function("post", [s, t0, X], [u_cmd, u, explicit])
         inputs = ca.Function("inputs", [s, t0, X], [u_cmd, u])
         if self.integrator == "cvodes":
             return {"x": X, "t": s, "p": t0, "ode": explicit}, post, inputs
         qdd = ca.MX.sym("qdd", n)
-        alg = self.model.equations.implicit(jacobian=self.jacobian)(x[:n], x[n:], qdd, u,
-                                                                    self.p)
+        alg = eq.implicit(jacobian=self.jacobian)(x[:n], x[n:], qdd, u, self.p)
         dae = {"x": X, "z": qdd, "t": s, "p": t0,
                "ode": ca.vertcat(x[n:], qdd, xc_dot, td_dot), "alg": alg}
         return dae, post, inputs
