@@ -442,7 +442,8 @@ def _check_highest(model):
     static = max([abs(float(np.sum(qs[t["index"]]))) for t in tip] + [0.0])
     atol = min(1e-8, 1e-3 * static) if static > 0 else 1e-8
     stiff = fmax > 1e3 or fmax / fmin > 100
-    advice = ("cvodes (BDF, implicit) or idas" if stiff else "cvodes (any integrator)")
+    advice = ("cvodes (implicit: BDF, or Adams when no mode is damped, as simulate chooses) "
+              "or idas" if stiff else "cvodes (any integrator)")
     return Check("highest_frequency", True, fmax, None,
                  f"highest natural frequency {fmax:.4g} Hz, lowest {fmin:.4g} Hz (ratio "
                  f"{fmax / fmin:.3g}): use {advice} with rtol 1e-6 and atol {atol:.1e} "
