@@ -24,13 +24,13 @@ Newton matrices, and what the multiple-shooting transcription's collocation inte
 steps) solves with M assembled from the velocities' Jacobians instead: T is a sum of
 quadratic forms 1/2 f_k^T W_k f_k of velocities linear in qd (material points, section
 rotation rates, bodies, drives; ``flexarm.energies.Energies.kinetic_terms``), so
-M = sum A_k^T W_k A_k with A_k = df_k/dqd. It equals the Hessian of T to rounding in half its operations (the
-paper's ODE 24.7k -> 19.0k instructions, 27 coordinates 262k -> 133k). The implicit
-residual (IDAS and the direct-collocation NLPs), the linearisations the controllers are
-designed on (outputs included), ``explicit`` and ``mass_matrix`` keep the Hessian: the
-collocation's per-point derivatives are no smaller when assembled (Hessian 439k against
-430k instructions), and IPOPT's path on the robust designs moves with rounding, so those
-NLPs and the designed gains stay the same to the bit.
+M = sum A_k^T W_k A_k with A_k = df_k/dqd. It equals the Hessian of T to rounding in half
+its operations (the paper's ODE 24.7k -> 19.0k instructions, 27 coordinates 262k -> 133k).
+The implicit residual (IDAS and the direct-collocation NLPs), the linearisations the
+controllers are designed on (outputs included), ``explicit`` and ``mass_matrix`` keep the
+Hessian: the collocation's per-point derivatives are no smaller when assembled (Hessian
+439k against 430k instructions), and IPOPT's path on the robust designs moves with
+rounding, so those NLPs and the designed gains stay the same to the bit.
 
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
 mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural

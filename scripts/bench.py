@@ -67,6 +67,17 @@ def median_time(fn, repeat):
     return statistics.median(times)
 
 
+def _ptp_wall(model, ctrl, spec, repeat, **kwargs):
+    """The median wall time of the task's simulation (``simulate``'s ``wall_s``, compilation
+    excluded) over ``repeat`` runs after a short warm-up one, and the last run's result."""
+    simulate(model, spec["start"], 0.01, 0.002, controller=ctrl, **kwargs)  # compile/warm
+    walls = []
+    for _ in range(repeat):
+        res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl, **kwargs)
+        walls.append(res.wall_s)
+    return statistics.median(walls), res
+
+
 def _states(model, N, seed=0):
     """N random states and inputs of a model (joints in range, small modal coordinates)."""
     n, nj = model.nq, model.ntau
@@ -194,16 +205,12 @@ def bench_modes(repeat, compile_jacobian):
                     exact.jacobian(), (X, U, P, np.zeros((2 * model.nq, 1000))), repeat, 1000),
                     "us", key=f"{tag}_jacobian_exact")
         _, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", ov)
-        simulate(model, spec["start"], 0.01, 0.002, controller=ctrl)
-        walls = []
-        for _ in range(repeat):
-            res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
-            walls.append(res.wall_s)
-        row(f"  ({b},{t}): PTP centred, CVODES", statistics.median(walls), "s",
+        wall, res = _ptp_wall(model, ctrl, spec, repeat)
+        row(f"  ({b},{t}): PTP centred, CVODES", wall, "s",
             f"{res.stats['nsteps']} steps, status {res.status}", key=f"{tag}_ptp")
         sizes.append(model.nq)
         rhs_us.append(rhs)
-        ptp_s.append(statistics.median(walls))
+        ptp_s.append(wall)
     slope = np.polyfit(np.log(sizes), np.log(rhs_us), 1)[0]
     row("RHS cost growth exponent in nq (log-log fit)", slope, "", key="modes_rhs_growth_exponent")
     slope = np.polyfit(np.log(sizes), np.log(ptp_s), 1)[0]
@@ -218,30 +225,21 @@ def bench_ptp(repeat):
         for integ in ("cvodes", "idas"):
             for jac in ("stiff", "exact", "differences"):
                 default = jac == DEFAULT_JACOBIAN[integ]
-                simulate(model, spec["start"], 0.01, 0.002, controller=ctrl, integrator=integ,
-                         jacobian=jac)  # compile/warm
-                walls = []
-                for _ in range(repeat):
-                    res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
-                                   integrator=integ, jacobian=jac)
-                    walls.append(res.wall_s)
+                wall, res = _ptp_wall(model, ctrl, spec, repeat, integrator=integ,
+                                      jacobian=jac)
                 st = res.stats
                 row(f"PTP {label}, {integ.upper()}, Jacobian {jac}"
-                    + (" (default)" if default else ""), statistics.median(walls), "s",
+                    + (" (default)" if default else ""), wall, "s",
                     f"{st['nsteps']} steps, {st['nniters']} Newton iterations, "
                     f"{st['nncfails']} convergence / {st['netfails']} error failures, "
                     f"{st['njevals']} Jacobians ({st['jacobian_s']:.3f} s), status {res.status}",
                     key=f"ptp_{label}_{integ}" + ("" if default else f"_{jac}"))
     model, ctrl, spec = build_ptp("spherical_rrp", "lqi_paper", {"link3.structural_damping": 0.0})
     for method in (None, "bdf"):  # the default (Adams for undamped modes), and BDF
-        walls = []
-        for _ in range(repeat):
-            res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl,
-                           method=method)
-            walls.append(res.wall_s)
+        wall, res = _ptp_wall(model, ctrl, spec, repeat, method=method)
         st = res.stats
         row(f"PTP centred, CVODES, link3.structural_damping = 0, {st['method']}"
-            + (" (default)" if method is None else ""), statistics.median(walls), "s",
+            + (" (default)" if method is None else ""), wall, "s",
             f"{st['nsteps']} steps, {st['njevals']} Jacobians ({st['jacobian_s']:.2f} s), "
             f"status {res.status}",
             key="ptp_centred_undamped_cvodes" + ("" if method is None else f"_{method}"))
@@ -255,23 +253,19 @@ def bench_controllers(repeat):
 
     say("controllers (the paper's 5-s PTP, rtol 1e-6, atol 1e-8)")
     model, lqi, spec = build_ptp("spherical_rrp", "lqi_paper")
-    runs = [("LQI step, continuous law", "ptp_lqi_continuous", lqi, None),
+    runs = [("LQI step, continuous law", "ptp_lqi_continuous", lqi),
             ("LQI step, sampled at 1 kHz (zero-order hold)", "ptp_lqi_sampled_1khz",
-             lqi.sampled(1e-3), None)]
+             lqi.sampled(1e-3))]
     for name in ("lqi_zvd", "lqr_flexible", "lqg_strain", "pd_gravity", "mpc_paper"):
         c = flexarm.controller_from_spec(model, flexarm.load_controller(name))
         kind = "sampled" if c.sample_time else "continuous"
-        runs.append((f"{name} (file), {kind} law", f"ptp_{name}", c, None))
-    for label, key, ctrl, ref in runs:
-        simulate(model, spec["start"], 0.01, 0.002, controller=ctrl)  # compile/warm
-        walls = []
-        for _ in range(repeat):
-            res = simulate(model, spec["start"], spec["tf"], spec["dt"], controller=ctrl)
-            walls.append(res.wall_s)
+        runs.append((f"{name} (file), {kind} law", f"ptp_{name}", c))
+    for label, key, ctrl in runs:
+        wall, res = _ptp_wall(model, ctrl, spec, repeat)
         cs = res.stats.get("controller_stats")
         extra = (f", {cs['law_calls']} law calls, law max {1e3 * cs['max_solve_s']:.2f} ms"
                  if cs else "")
-        row(label, statistics.median(walls), "s",
+        row(label, wall, "s",
             f"{res.stats['nsteps']} steps{extra}, status {res.status}", key=key)
         if cs:
             row(f"  {label}: law per sample, median", 1e3 * cs["median_solve_s"], "ms",
