@@ -636,21 +636,13 @@ def main(argv=None):
         # symbolic build that keeps the interpreter away for 5 s is left with status 130
         # (not in a sweep: it writes the summary of the finished cases before it exits)
         with recording(exit_after=None if args.command == "sweep" else 5.0):
-            try:
-                code = args.func(args)
-                # a Ctrl-C that CasADi swallowed and the command finished after: still an
-                # interrupt (a sweep reports its own, with the summary of its finished cases)
-                if args.command != "sweep" and interrupted():
-                    raise KeyboardInterrupt
-                return code
-            except (KeyboardInterrupt, FlexarmError):
-                raise
-            except Exception:
-                # a KeyboardInterrupt raised inside a C extension's callback comes out as
-                # another error (SystemError, RuntimeError): after Ctrl-C it is the interrupt
-                if interrupted():
-                    raise KeyboardInterrupt from None
-                raise
+            # (an error leaving the block after a Ctrl-C is raised as the interrupt)
+            code = args.func(args)
+            # a Ctrl-C that CasADi swallowed and the command finished after: still an
+            # interrupt (a sweep reports its own, with the summary of its finished cases)
+            if args.command != "sweep" and interrupted():
+                raise KeyboardInterrupt
+            return code
     except FlexarmError as exc:
         print(f"flexarm: error: {exc}", file=sys.stderr)
         return 2

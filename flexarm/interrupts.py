@@ -88,6 +88,14 @@ def _watchdog(read_fd, grace_s, code):
             os._exit(code)
 
 
+def _raise_interrupt_if_caused(rec, exc):
+    """After a SIGINT in the block, an error leaving it is the interrupt: a
+    ``KeyboardInterrupt`` raised inside a C extension comes out as another error (CPython's
+    SystemError "returned a result with an exception set", CasADi's RuntimeError)."""
+    if rec.interrupted:
+        raise KeyboardInterrupt from exc
+
+
 @contextlib.contextmanager
 def recording(exit_after=None, exit_code=130):
     """Record SIGINT for the block; the previous handler still runs (by default it raises
@@ -106,6 +114,12 @@ def recording(exit_after=None, exit_code=130):
     ------
     object
         With ``interrupted`` (bool) and ``count`` (SIGINTs received in the block).
+
+    Raises
+    ------
+    KeyboardInterrupt
+        Also in place of any other error that leaves the block after a SIGINT arrived in it
+        (the original is its ``__cause__``).
     """
     rec = _Recorder()
     main = threading.current_thread() is threading.main_thread()
@@ -115,6 +129,9 @@ def recording(exit_after=None, exit_code=130):
         _active.append(rec)
         try:
             yield rec
+        except Exception as exc:
+            _raise_interrupt_if_caused(rec, exc)
+            raise
         finally:
             _active.remove(rec)
         return
@@ -147,6 +164,9 @@ def recording(exit_after=None, exit_code=130):
     _active.append(rec)
     try:
         yield rec
+    except Exception as exc:
+        _raise_interrupt_if_caused(rec, exc)
+        raise
     finally:
         _active.remove(rec)
         signal.signal(signal.SIGINT, previous)

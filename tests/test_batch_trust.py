@@ -386,6 +386,27 @@ def test_a_ctrl_c_that_casadi_swallowed_and_recovered_from_is_still_an_interrupt
             pytest.fail(f"not interrupted: {res.status} {res.message}")
 
 
+def test_an_error_that_a_ctrl_c_caused_in_c_code_leaves_recording_as_the_interrupt():
+    """CI saw it once in 399 tests: the SIGINT landed in casadi's DM.__array__ (C code)
+    just after CVODES returned, and CPython raised SystemError ("returned a result with an
+    exception set") instead of KeyboardInterrupt. Here the swallowed SIGINT is made
+    deterministic; the same error without a SIGINT must pass through unchanged."""
+    from flexarm.interrupts import recording
+
+    with pytest.raises(KeyboardInterrupt) as info:
+        with recording():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)
+            except KeyboardInterrupt:
+                pass  # what the C extension did with it
+            raise SystemError("<function DM.__array__> returned a result with an exception set")
+    assert isinstance(info.value.__cause__, SystemError)
+    with pytest.raises(SystemError):
+        with recording():
+            raise SystemError("not an interrupt")
+
+
 def test_recording_chains_to_the_previous_handler_and_restores_it():
     from flexarm.interrupts import interrupted, recording
 
