@@ -8,11 +8,16 @@ CasADi version, so the compilation is paid once per model and machine.
 
 Most Functions compile at ``-O1``: the per-point derivatives are hundreds of thousands of
 instructions, and gcc's time grows steeply with the optimisation level on code that size.
-A small, hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles
-for this machine's CPU at ``-O3 -march=native`` (FMA and vector instructions), its library
-then keyed by the CPU as well; measured on the paper's arm, the PTP's integration 0.131 ->
-0.109 s (5920 -> 5682 steps, the same run to 1.3e-7), where the (8,8) modes' ODE took
-828 s to compile at ``-O3`` against 92 s at ``-O1`` (hence :data:`FAST_LIMIT`).
+A hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles for
+this machine's CPU at ``-O3 -march=native`` (FMA and vector instructions), its library then
+keyed by the CPU as well; measured on the paper's arm, the PTP's integration 0.131 ->
+0.109 s (5920 -> 5682 steps, the same run to 1.3e-7). gcc's time grows steeply with the
+size of one C function, not with their number (the (8,8) modes' ODE as one function: 828 s
+at ``-O3``, 117 s at ``-O1``), so ``-O3`` is given only to libraries whose largest SX
+Function has at most :data:`FAST_LIMIT` instructions (:func:`largest_piece`), and the
+ODE is composed of small pieces (:mod:`flexarm.equations`). ``-flto=auto`` compiles those
+pieces in parallel (the (8,8) ODE with its Newton matrix 47 -> 25 s on 2 cores, the same
+speed).
 """
 
 import hashlib
@@ -27,13 +32,14 @@ from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compile_function", "cache_dir", "compiler", "FLAGS", "FAST_FLAGS", "FAST_LIMIT"]
+__all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "FLAGS", "FAST_FLAGS",
+           "FAST_LIMIT"]
 
 #: gcc flags of every compiled Function
 FLAGS = ["-O1", "-fPIC", "-shared"]
 #: gcc flags of a small hot Function (``fast=True``): optimised for this machine's CPU
-FAST_FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
-#: the largest Function (instructions on CasADi's VM, with its companions) given FAST_FLAGS
+FAST_FLAGS = ["-O3", "-march=native", "-flto=auto", "-fPIC", "-shared"]
+#: the largest SX Function (instructions on CasADi's VM) of a library given FAST_FLAGS
 FAST_LIMIT = 60_000
 _SCHEME = 3  # bump when the generated code changes for the same Function
 _warned = set()
@@ -67,6 +73,25 @@ def _cpu():
         return platform.machine() + platform.processor()
 
 
+def largest_piece(funs):
+    """The most instructions of one SX Function among ``funs`` and the Functions they call.
+
+    gcc compiles each generated C function on its own, and its time grows steeply with one
+    function's size (its register allocator on one basic block), not with their number.
+
+    Parameters
+    ----------
+    funs : sequence of casadi.Function
+
+    Returns
+    -------
+    int
+    """
+    sizes = [g.n_instructions() for f in funs for g in (f, *f.find_functions())
+             if g.is_a("SXFunction")]
+    return max(sizes, default=0)
+
+
 def compile_function(fun, companions=(), options=None, stats=None, fast=False):
     """Return ``fun`` compiled to C, loaded once as a CasADi external, or ``fun`` itself.
 
@@ -83,8 +108,9 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
         Filled with ``compile_s`` (0 when the cache had it), ``cached`` and ``compiled``
         (bool), ``library`` (its path, or None) and ``flags``.
     fast : bool
-        A small hot Function: :data:`FAST_FLAGS` when it has at most :data:`FAST_LIMIT`
-        instructions (:data:`FLAGS` otherwise, and if the compiler refuses them).
+        A hot Function: :data:`FAST_FLAGS` when none of the SX Functions in the library has
+        more than :data:`FAST_LIMIT` instructions (:func:`largest_piece`; :data:`FLAGS`
+        otherwise, and if the compiler refuses them).
 
     Returns
     -------
@@ -99,7 +125,7 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
         _say("nocc", "no C compiler found (or FLEXARM_CODEGEN=0): running on CasADi's virtual "
                      "machine, slower but the same numbers.")
         return fun
-    if fast and sum(f.n_instructions() for f in (fun, *companions)) <= FAST_LIMIT:
+    if fast and largest_piece((fun, *companions)) <= FAST_LIMIT:
         out = _compile(fun, companions, options, stats, cc, FAST_FLAGS, quiet=True)
         if out is not None:
             return out

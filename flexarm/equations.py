@@ -32,6 +32,18 @@ Hessian: the collocation's per-point derivatives are no smaller when assembled (
 439k against 430k instructions), and IPOPT's path on the robust designs moves with
 rounding, so those NLPs and the designed gains stay the same to the bit.
 
+The compiled ODE is composed of pieces rather than compiled as one expression: the kinetic
+terms in contiguous groups of at most about :data:`PIECE_LIMIT` instructions, each giving
+its share of M and of h (differentiated from the group's own T), then the applied forces
+and one LDL^T solve; its stiff Newton matrix likewise, with the columns of the forces'
+rates and their solves in blocks. gcc compiles each piece as its own C function, and its
+time grows steeply with one function's size (its register allocator on one basic block):
+the (8,8) modes' ODE compiled in 117 s as one function at ``-O1`` and in 16 s as pieces,
+at ``-O3 -march=native`` (:data:`flexarm.codegen.FAST_LIMIT` applies to the largest
+piece), and its right-hand side costs 33 us instead of 62 us; the paper's arm's is the
+same speed (7.6 us) and compiles in 2.3 s instead of 7.4 s. The compiled ODE equals
+``parametric["ode"]`` to rounding.
+
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
 mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural
 damping, inputs) exact and the velocity terms left out, costs 20 us instead of 300 us, and
@@ -43,16 +55,46 @@ import casadi as ca
 from .codegen import compile_function
 from .energies import build_energies
 
-__all__ = ["Equations", "JACOBIANS"]
+__all__ = ["Equations", "JACOBIANS", "PIECE_LIMIT"]
 
 JACOBIANS = ("exact", "differences", "stiff")
+#: the most instructions (CasADi's VM) of one kinetic piece of the compiled ODE (module notes)
+PIECE_LIMIT = 15_000
 
 
-def _spd_solve(M, B):
-    """M^-1 B for a symmetric positive definite SX matrix M by a symbolic LDL^T
-    factorisation, which needs no pivoting on such a matrix and so keeps the accuracy of a
-    numerical Cholesky solve (CasADi's expanded ``solve`` loses about three more digits on
-    the ill-conditioned mass matrices here, cond(M) ~ 1e7), in a third of its operations."""
+def _groups(sizes, limit):
+    """Contiguous (start, end) ranges of ``sizes`` summing to at most ``limit`` each (an
+    item larger than ``limit`` alone)."""
+    ranges, start, total = [], 0, 0
+    for k, size in enumerate(sizes):
+        if k > start and total + size > limit:
+            ranges.append((start, k))
+            start, total = k, 0
+        total += size
+    return ranges + [(start, len(sizes))] if sizes else ranges
+
+
+def _packed(M):
+    """The lower triangle of a symmetric SX matrix, column by column."""
+    n = M.shape[0]
+    return ca.vertcat(*[M[i, j] for j in range(n) for i in range(j, n)])
+
+
+def _unpacked(v, n):
+    """The symmetric n x n SX matrix of a packed lower triangle ``v``."""
+    M = ca.SX(n, n)
+    k = 0
+    for j in range(n):
+        for i in range(j, n):
+            M[i, j] = v[k]
+            M[j, i] = v[k]
+            k += 1
+    return M
+
+
+def _ldl(M):
+    """The LDL^T factors of a symmetric positive definite SX matrix, packed as its lower
+    triangle column by column (d on the diagonal, L below it)."""
     n = M.shape[0]
     zero = ca.SX(0)
     L, d = {}, [None] * n
@@ -60,16 +102,32 @@ def _spd_solve(M, B):
         d[j] = M[j, j] - sum((L[j, k] ** 2 * d[k] for k in range(j)), zero)
         for i in range(j + 1, n):
             L[i, j] = (M[i, j] - sum((L[i, k] * L[j, k] * d[k] for k in range(j)), zero)) / d[j]
+    return ca.vertcat(*[d[j] if i == j else L[i, j] for j in range(n) for i in range(j, n)])
+
+
+def _ldl_solve(factors, B):
+    """M^-1 B from the packed LDL^T factors of M (:func:`_ldl`)."""
+    n = B.shape[0]
+    zero = ca.SX(0)
+    F = _unpacked(factors, n)
     columns = []
     for c in range(B.shape[1]):
         y = [None] * n
         for i in range(n):
-            y[i] = B[i, c] - sum((L[i, k] * y[k] for k in range(i)), zero)
+            y[i] = B[i, c] - sum((F[i, k] * y[k] for k in range(i)), zero)
         x = [None] * n
         for i in reversed(range(n)):
-            x[i] = y[i] / d[i] - sum((L[k, i] * x[k] for k in range(i + 1, n)), zero)
+            x[i] = y[i] / F[i, i] - sum((F[k, i] * x[k] for k in range(i + 1, n)), zero)
         columns.append(ca.vertcat(*x))
     return ca.horzcat(*columns) if columns else ca.SX(n, 0)
+
+
+def _spd_solve(M, B):
+    """M^-1 B for a symmetric positive definite SX matrix M by a symbolic LDL^T
+    factorisation, which needs no pivoting on such a matrix and so keeps the accuracy of a
+    numerical Cholesky solve (CasADi's expanded ``solve`` loses about three more digits on
+    the ill-conditioned mass matrices here, cond(M) ~ 1e7), in a third of its operations."""
+    return _ldl_solve(_ldl(M), B)
 
 
 def _check_jacobian(jacobian):
@@ -172,6 +230,7 @@ class Equations:
         self.flexible_index = list(fi)
         self.parameter_names = list(chain.params.names)
         self._forces = (Q, dV)  # the applied forces and the potential's gradient
+        self._kinetic_terms = en.kinetic_terms
         self._products = {}
         self._stats = {}
 
@@ -206,19 +265,6 @@ class Equations:
         B = ca.vertcat(ca.SX(n, nj), _spd_solve(M, ca.jacobian(rhs, tau)))
         return A, B
 
-    def _stiff_jacobian(self):
-        """SX (A, B) of the stiff part of the ODE: the mass matrix, the stiffness dV/dq and
-        the applied forces' rates (damping, inputs) exact, the velocity terms h(q, qd) and
-        dM/dq left out. A Newton matrix for the integrators, not a derivative."""
-        s = self.symbols
-        q, qd, tau, M = s["q"], s["qd"], s["tau"], s["M_ode"]
-        Q, dV = self._forces
-        n, nj = self.nq, self.ntau
-        drx = ca.horzcat(ca.jacobian(dV - Q, q), -ca.jacobian(Q, qd))
-        A = ca.vertcat(ca.horzcat(ca.SX(n, n), ca.SX.eye(n)), -_spd_solve(M, drx))
-        B = ca.vertcat(ca.SX(n, nj), _spd_solve(M, ca.jacobian(Q, tau)))
-        return A, B
-
     # ------------------------------------------------------------------ products
     def ode(self, compiled=True, jacobian="differences"):
         """The ODE ``(x, tau, p) -> xdot``, x = [q; qd].
@@ -245,19 +291,103 @@ class Equations:
             return self.parametric["ode"]
         return self._memo(("ode", jacobian), lambda: self._compiled_ode(jacobian))
 
-    def _compiled_ode(self, jacobian):
+    def _ode_pieces(self):
+        """The SX Functions the compiled ODE is composed of (module notes): over contiguous
+        groups of the kinetic terms, ``(q, qd, p) -> (M_k packed, h_k)``; the applied forces
+        ``(q, qd, tau, p) -> Q - dV/dq``; and the LDL^T solve ``(M packed, r) -> M^-1 r``."""
         s = self.symbols
-        x = ca.vertcat(s["q"], s["qd"])
-        xdot = ca.vertcat(s["qd"], s["qdd_ode"])
+        q, qd, tau, p = s["q"], s["qd"], s["tau"], s["p"]
+        n = self.nq
+        args = [q, qd, p]
+
+        def bias(T):  # h = (d/dq dT/dqd) qd - dT/dq
+            return ca.jtimes(ca.gradient(T, qd), q, qd) - ca.gradient(T, q)
+
+        masses, energies, sizes = [], [], []  # each kinetic term's M_k (packed) and T_k
+        for f, W in self._kinetic_terms:
+            A = ca.jacobian(f, qd)
+            masses.append(_packed(A.T @ W @ A))
+            energies.append(0.5 * ca.dot(f, W @ f))
+            sizes.append(ca.Function("share", args, [masses[-1], bias(energies[-1])])
+                         .n_instructions())
+        pieces = []
+        for k, (a, b) in enumerate(_groups(sizes, PIECE_LIMIT)):
+            # h of the group's T (one reverse sweep through the motion its terms share)
+            M = sum(masses[a:b], ca.SX(0))
+            pieces.append(ca.Function(f"kinetic_{k}", args, [M, bias(sum(energies[a:b]))],
+                                      {"cse": True}))
+        Q, dV = self._forces
+        forces = ca.Function("forces", [q, qd, tau, p], [Q - dV], {"cse": True})
+        packed = ca.SX.sym("M", n * (n + 1) // 2)
+        r = ca.SX.sym("r", n)
+        solve = ca.Function("solve", [packed, r], [_spd_solve(_unpacked(packed, n), r)],
+                            {"cse": True})
+        return pieces, forces, solve
+
+    def _composed(self, pieces):
+        """MX symbols (x, tau, p), q, qd and the sums of the pieces' packed M and h."""
+        n = self.nq
+        x = ca.MX.sym("x", 2 * n)
+        tau = ca.MX.sym("tau", self.ntau)
+        p = ca.MX.sym("p", self.symbols["p"].shape[0])
+        q, qd = x[:n], x[n:]
+        packed, h = 0, 0
+        for piece in pieces:
+            m_k, h_k = piece(q, qd, p)
+            packed, h = packed + m_k, h + h_k
+        return x, tau, p, q, qd, packed, h
+
+    def _stiff_companion(self, name, pieces):
+        """The stiff part of the ODE's Jacobian, composed of its pieces: the mass matrix, the
+        stiffness dV/dq and the applied forces' rates (damping, inputs) exact, the velocity
+        terms h(q, qd) and dM/dq left out. A Newton matrix for the integrators, not a
+        derivative."""
+        s = self.symbols
+        n, nj = self.nq, self.ntau
+        Q, dV = self._forces
+        # M^-1 [d(dV - Q)/dq, -dQ/dqd, -dQ/dtau]: one factorisation for every column
+        R = ca.horzcat(ca.jacobian(dV - Q, s["q"]), -ca.jacobian(Q, s["qd"]),
+                       -ca.jacobian(Q, s["tau"]))
+        packed_sym = ca.SX.sym("M", n * (n + 1) // 2)
+        factor = ca.Function("ldl", [packed_sym], [_ldl(_unpacked(packed_sym, n))], {"cse": True})
+        x, tau, p, q, qd, packed, _ = self._composed(pieces)
+        factors = factor(packed)
+        # the columns in blocks of about PIECE_LIMIT instructions, for their rates and for
+        # their solves (about 2 n^2 each)
+        args = [s["q"], s["qd"], s["tau"], s["p"]]
+        sizes = [ca.Function("rate", args, [R[:, c]]).n_instructions() + 2 * n * n
+                 for c in range(R.shape[1])]
+        blocks = []
+        for a, b in _groups(sizes, PIECE_LIMIT):
+            rates = ca.Function(f"stiff_rates_{a}", args, [R[:, a:b]], {"cse": True})
+            R_sym = ca.SX.sym("R", R[:, a:b].sparsity())
+            solve = ca.Function(f"stiff_solve_{a}", [packed_sym, R_sym],
+                                [_ldl_solve(packed_sym, R_sym)], {"cse": True})
+            blocks.append(solve(factors, rates(q, qd, tau, p)))
+        Y = ca.horzcat(*blocks)
+        A = ca.vertcat(ca.horzcat(ca.MX(n, n), ca.MX.eye(n)), -Y[:, :2 * n])
+        B = ca.vertcat(ca.MX(n, nj), -Y[:, 2 * n:])
+        return ca.Function(f"jac_{name}", [x, tau, p, ca.MX.sym("out_xdot", 2 * n)],
+                           [A, B, ca.MX(2 * n, p.shape[0])], ["x", "tau", "p", "out_xdot"],
+                           ["jac_xdot_x", "jac_xdot_tau", "jac_xdot_p"])
+
+    def _compiled_ode(self, jacobian):
+        # composed of pieces (module notes): gcc's time grows steeply with one C function's
+        # size, not with their number
+        pieces, forces, solve = self._memo(("ode_pieces",), self._ode_pieces)
+        x, tau, p, q, qd, packed, h = self._composed(pieces)
+        xdot = ca.vertcat(qd, solve(packed, forces(q, qd, tau, p) - h))
         name = f"{self.name}_ode"
-        fun = ca.Function(name, [x, s["tau"], s["p"]], [xdot], ["x", "tau", "p"], ["xdot"],
-                          {"cse": True})
+        fun = ca.Function(name, [x, tau, p], [xdot], ["x", "tau", "p"], ["xdot"])
         companions = ()
-        if jacobian in ("exact", "stiff"):
-            A, B = self._state_jacobian() if jacobian == "exact" else self._stiff_jacobian()
-            nominal = ca.SX.sym("out_xdot", xdot.shape[0])
-            jac = ca.Function(f"jac_{name}", [x, s["tau"], s["p"], nominal],
-                              [A, B, ca.SX(xdot.shape[0], s["p"].shape[0])],
+        if jacobian == "stiff":
+            companions = (self._stiff_companion(name, pieces),)
+        elif jacobian == "exact":
+            s = self.symbols
+            A, B = self._state_jacobian()
+            sx = ca.vertcat(s["q"], s["qd"])
+            jac = ca.Function(f"jac_{name}", [sx, s["tau"], s["p"], ca.SX.sym("out_xdot", 2 * self.nq)],
+                              [A, B, ca.SX(2 * self.nq, s["p"].shape[0])],
                               ["x", "tau", "p", "out_xdot"],
                               ["jac_xdot_x", "jac_xdot_tau", "jac_xdot_p"], {"cse": True})
             companions = (jac,)
@@ -295,7 +425,7 @@ class Equations:
             nominal = ca.SX.sym("out_residual", self.nq)
             if jacobian == "exact":
                 blocks = [ca.jacobian(r, a) for a in args[:4]]
-            else:  # the stiff part (see _stiff_jacobian): M, dV/dq and the forces' rates
+            else:  # the stiff part (see _stiff_companion): M, dV/dq and the forces' rates
                 Q, dV = self._forces
                 blocks = [ca.jacobian(dV - Q, s["q"]), -ca.jacobian(Q, s["qd"]), s["M"],
                           -ca.jacobian(Q, s["tau"])]

@@ -57,6 +57,29 @@ def test_a_large_function_keeps_the_portable_flags(cache, monkeypatch):
     assert stats["flags"] == (" ".join(codegen.FLAGS) if HAVE_CC else None)
 
 
+def test_the_fast_flags_follow_the_largest_piece_not_the_total(cache, monkeypatch):
+    """gcc's time grows with one C function's size, not with their number: an MX Function
+    composed of SX pieces each at most FAST_LIMIT gets FAST_FLAGS although their total is
+    larger, and keeps FLAGS when one piece is larger (the counts are CasADi's own)."""
+    small, other = _fun("piece_a"), _fun("piece_b")
+    x = ca.MX.sym("x", 3)
+    composed = ca.Function("composed", [x], [small(x) + other(2 * x)])
+    sizes = [small.n_instructions(), other.n_instructions()]
+    assert codegen.largest_piece([composed]) == max(sizes)
+    monkeypatch.setattr(codegen, "FAST_LIMIT", max(sizes))  # below the total of both
+    assert sum(sizes) > codegen.FAST_LIMIT
+    stats = {}
+    out = codegen.compile_function(composed, stats=stats, fast=True)
+    assert stats["flags"] == (" ".join(codegen.FAST_FLAGS) if HAVE_CC else None)
+    v = np.array([0.3, -1.2, 2.5])
+    assert np.allclose(np.array(out(v)).ravel(), np.array(composed(v)).ravel(), rtol=1e-14,
+                       atol=0)
+    monkeypatch.setattr(codegen, "FAST_LIMIT", max(sizes) - 1)
+    stats = {}
+    codegen.compile_function(composed, stats=stats, fast=True)
+    assert stats["flags"] == (" ".join(codegen.FLAGS) if HAVE_CC else None)
+
+
 def test_a_compiler_that_refuses_the_cpu_flags_gets_the_portable_ones(cache, tmp_path,
                                                                         monkeypatch):
     """A C compiler without -march=native (a wrapper that refuses it here): the Function is
