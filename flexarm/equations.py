@@ -350,6 +350,7 @@ class Equations:
                        -ca.jacobian(Q, s["tau"]))
         packed_sym = ca.SX.sym("M", n * (n + 1) // 2)
         factor = ca.Function("ldl", [packed_sym], [_ldl(_unpacked(packed_sym, n))], {"cse": True})
+        # (the pieces' h goes unused here: M-only pieces would be more code to compile)
         x, tau, p, q, qd, packed, _ = self._composed(pieces)
         factors = factor(packed)
         # the columns in blocks of about PIECE_LIMIT instructions, for their rates and for
@@ -383,11 +384,11 @@ class Equations:
         if jacobian == "stiff":
             companions = (self._stiff_companion(name, pieces),)
         elif jacobian == "exact":
-            s = self.symbols
-            A, B = self._state_jacobian()
-            sx = ca.vertcat(s["q"], s["qd"])
-            jac = ca.Function(f"jac_{name}", [sx, s["tau"], s["p"], ca.SX.sym("out_xdot", 2 * self.nq)],
-                              [A, B, ca.SX(2 * self.nq, s["p"].shape[0])],
+            s, n2 = self.symbols, 2 * self.nq
+            A, B = self._state_jacobian()  # one SX Function: its AD shares the sweeps
+            jac = ca.Function(f"jac_{name}", [ca.vertcat(s["q"], s["qd"]), s["tau"], s["p"],
+                                              ca.SX.sym("out_xdot", n2)],
+                              [A, B, ca.SX(n2, s["p"].shape[0])],
                               ["x", "tau", "p", "out_xdot"],
                               ["jac_xdot_x", "jac_xdot_tau", "jac_xdot_p"], {"cse": True})
             companions = (jac,)
