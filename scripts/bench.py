@@ -9,7 +9,8 @@ Rows:
   compilation of its ODE (cold, in a fresh cache); evaluating M, the explicit right-hand side
   and its Jacobians (exact, and forward differences of the compiled code), each per
   evaluation amortised over a mapped Function of 1,000 states.
-- modes: the same for (bending, torsion) modes (2,2), (4,4), (8,8) of link 3, with the PTP's
+- modes: the same for (bending, torsion) modes (2,2), (4,4), (8,8) of link 3, with the cold
+  compilation a first simulation pays (the ODE with its stiff Newton matrix), the PTP's
   wall time and the growth exponents in the number of coordinates.
 - ptp: the paper's 5-s PTP (centred, offset) with CVODES and IDAS at rtol 1e-6, each with
   both Newton matrices (steps, Newton iterations, failures, Jacobian evaluations), and
@@ -189,6 +190,9 @@ def bench_modes(repeat, compile_jacobian):
         row(f"  ({b},{t}): cold compilation of the RHS", t_c, "s",
             f"{model.equations.ode(compiled=False).n_instructions()} instructions (VM)",
             key=f"{tag}_compile")
+        _, t_s = _cold(lambda: load_model("spherical_rrp", ov).equations.ode(jacobian="stiff"))
+        row(f"  ({b},{t}): cold compilation with the stiff Newton matrix", t_s, "s",
+            "what a first simulation compiles", key=f"{tag}_compile_stiff")
         X, U, P = _states(model, 1000)  # fd: loaded from the cold cache (still mapped)
         rhs = _per_evaluation(fd, (X, U, P), repeat, 1000)
         row(f"  ({b},{t}): RHS, compiled", rhs, "us", key=f"{tag}_rhs")
