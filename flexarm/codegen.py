@@ -16,8 +16,9 @@ size of one C function, not with their number (the (8,8) modes' ODE as one funct
 at ``-O3``, 117 s at ``-O1``), so ``-O3`` is given only to libraries whose largest SX
 Function has at most :data:`FAST_LIMIT` instructions (:func:`largest_piece`), and the
 ODE is composed of small pieces (:mod:`flexarm.equations`). ``-flto=auto`` compiles those
-pieces in parallel (the (8,8) ODE with its Newton matrix 47 -> 25 s on 2 cores, the same
-speed).
+pieces in parallel when ``make`` is on the PATH, serially otherwise (the (8,8) ODE with its
+Newton matrix 47 -> 25 s on 2 cores, at the same speed); a compiler that refuses it gets
+the same flags without it.
 """
 
 import hashlib
@@ -37,7 +38,7 @@ __all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "FLAGS"
 
 #: gcc flags of every compiled Function
 FLAGS = ["-O1", "-fPIC", "-shared"]
-#: gcc flags of a small hot Function (``fast=True``): optimised for this machine's CPU
+#: gcc flags of a hot Function (``fast=True``): optimised for this machine's CPU
 FAST_FLAGS = ["-O3", "-march=native", "-flto=auto", "-fPIC", "-shared"]
 #: the largest SX Function (instructions on CasADi's VM) of a library given FAST_FLAGS
 FAST_LIMIT = 60_000
@@ -98,9 +99,9 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
     Parameters
     ----------
     fun : casadi.Function
-        An SX Function.
+        An SX Function, or an MX Function of SX Functions (each its own C function).
     companions : sequence of casadi.Function, optional
-        SX Functions compiled into the same library, e.g. ``jac_<name>`` (CasADi's naming),
+        Functions compiled into the same library, e.g. ``jac_<name>`` (CasADi's naming),
         which the external then uses for its Jacobian instead of differences.
     options : dict, optional
         Options of the loaded external (``enable_fd``, ``is_diff_in``, ...).
@@ -109,8 +110,9 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
         (bool), ``library`` (its path, or None) and ``flags``.
     fast : bool
         A hot Function: :data:`FAST_FLAGS` when none of the SX Functions in the library has
-        more than :data:`FAST_LIMIT` instructions (:func:`largest_piece`; :data:`FLAGS`
-        otherwise, and if the compiler refuses them).
+        more than :data:`FAST_LIMIT` instructions (:func:`largest_piece`), without
+        ``-flto=auto`` if the compiler refuses it; :data:`FLAGS` otherwise, and if the
+        compiler refuses ``-march=native``.
 
     Returns
     -------
@@ -126,9 +128,11 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
                      "machine, slower but the same numbers.")
         return fun
     if fast and largest_piece((fun, *companions)) <= FAST_LIMIT:
-        out = _compile(fun, companions, options, stats, cc, FAST_FLAGS, quiet=True)
-        if out is not None:
-            return out
+        # a compiler that refuses link-time optimisation still gets -O3 for this CPU
+        for flags in (FAST_FLAGS, [f for f in FAST_FLAGS if not f.startswith("-flto")]):
+            out = _compile(fun, companions, options, stats, cc, flags, quiet=True)
+            if out is not None:
+                return out
     out = _compile(fun, companions, options, stats, cc, FLAGS, quiet=False)
     return fun if out is None else out
 

@@ -48,8 +48,8 @@ def test_a_small_hot_function_is_built_for_this_cpu_and_gives_the_same_numbers(c
 
 
 def test_a_large_function_keeps_the_portable_flags(cache, monkeypatch):
-    """Above FAST_LIMIT instructions gcc -O3's time grows steeply (the (8,8) ODE: 828 s
-    against 92 s at -O1), so fast=True falls back to FLAGS."""
+    """Above FAST_LIMIT instructions gcc -O3's time grows steeply (the (8,8) ODE as one
+    function: 828 s against 117 s at -O1), so fast=True falls back to FLAGS."""
     fun = _fun("large")
     monkeypatch.setattr(codegen, "FAST_LIMIT", fun.n_instructions() - 1)
     stats = {}
@@ -57,16 +57,25 @@ def test_a_large_function_keeps_the_portable_flags(cache, monkeypatch):
     assert stats["flags"] == (" ".join(codegen.FLAGS) if HAVE_CC else None)
 
 
+def _big(name, terms):
+    x = ca.SX.sym("x", 3)
+    return ca.Function(name, [x], [sum((ca.sin(k * x) for k in range(1, terms + 1)), 0)[:2]])
+
+
 def test_the_fast_flags_follow_the_largest_piece_not_the_total(cache, monkeypatch):
     """gcc's time grows with one C function's size, not with their number: an MX Function
-    composed of SX pieces each at most FAST_LIMIT gets FAST_FLAGS although their total is
-    larger, and keeps FLAGS when one piece is larger (the counts are CasADi's own)."""
-    small, other = _fun("piece_a"), _fun("piece_b")
+    composed of SX pieces (one called through a nested MX Function) gets FAST_FLAGS while its
+    largest piece is at most FAST_LIMIT, although their total is larger, and FLAGS once the
+    largest is over it (the counts are CasADi's own)."""
+    small, large, nested_piece = _fun("piece_a"), _big("piece_b", 6), _big("piece_c", 3)
     x = ca.MX.sym("x", 3)
-    composed = ca.Function("composed", [x], [small(x) + other(2 * x)])
-    sizes = [small.n_instructions(), other.n_instructions()]
-    assert codegen.largest_piece([composed]) == max(sizes)
-    monkeypatch.setattr(codegen, "FAST_LIMIT", max(sizes))  # below the total of both
+    nested = ca.Function("nested", [x], [nested_piece(x) * 2])
+    composed = ca.Function("composed", [x], [small(x) + large(2 * x) + nested(x)])
+    sizes = [f.n_instructions() for f in (small, large, nested_piece)]
+    assert len(set(sizes)) == 3  # a wrong pick (first, smallest, nested missed) shows
+    assert codegen.largest_piece([composed]) == max(sizes) == large.n_instructions()
+    assert codegen.largest_piece([ca.Function("top", [x], [nested(x)])]) == sizes[2]
+    monkeypatch.setattr(codegen, "FAST_LIMIT", max(sizes))  # below the total of the pieces
     assert sum(sizes) > codegen.FAST_LIMIT
     stats = {}
     out = codegen.compile_function(composed, stats=stats, fast=True)
@@ -80,16 +89,36 @@ def test_the_fast_flags_follow_the_largest_piece_not_the_total(cache, monkeypatc
     assert stats["flags"] == (" ".join(codegen.FLAGS) if HAVE_CC else None)
 
 
+def _refusing(tmp_path, monkeypatch, test):
+    """A CC wrapper around gcc that fails when an argument passes the shell ``test``."""
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\nfor a in "$@"; do {test} && exit 1; '
+                       f'done\nexec {gcc or "false"} "$@"\n')
+    wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("CC", str(wrapper))
+    return gcc
+
+
+def test_a_compiler_that_refuses_lto_still_gets_the_cpu_flags(cache, tmp_path, monkeypatch):
+    """-flto=auto refused (a compiler without the LTO plugin): -O3 -march=native without it,
+    not the portable -O1 (the paper's RHS 8.5 against 9.6 us, measured in review)."""
+    gcc = _refusing(tmp_path, monkeypatch, '[ "${a#-flto}" != "$a" ]')
+    stats = {}
+    fun = _fun("no_lto")
+    out = codegen.compile_function(fun, stats=stats, fast=True)
+    if gcc is None:
+        assert out is fun and not stats["compiled"]
+        return
+    assert stats["flags"] == " ".join(f for f in codegen.FAST_FLAGS if not f.startswith("-flto"))
+    assert "-march=native" in stats["flags"] and out.is_a("External")
+
+
 def test_a_compiler_that_refuses_the_cpu_flags_gets_the_portable_ones(cache, tmp_path,
                                                                         monkeypatch):
     """A C compiler without -march=native (a wrapper that refuses it here): the Function is
     still compiled, with FLAGS, and nothing is said about a failure."""
-    gcc = shutil.which("gcc") or shutil.which("cc")
-    wrapper = tmp_path / "cc"
-    wrapper.write_text(f'#!/bin/sh\nfor a in "$@"; do [ "$a" = "-march=native" ] && exit 1; '
-                       f'done\nexec {gcc or "false"} "$@"\n')
-    wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
-    monkeypatch.setenv("CC", str(wrapper))
+    gcc = _refusing(tmp_path, monkeypatch, '[ "$a" = "-march=native" ]')
     stats = {}
     fun = _fun("refused")
     out = codegen.compile_function(fun, stats=stats, fast=True)
