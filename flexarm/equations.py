@@ -35,14 +35,17 @@ rounding, so those NLPs and the designed gains stay the same to the bit.
 The compiled ODE is composed of pieces rather than compiled as one expression: the kinetic
 terms in contiguous groups of at most about :data:`PIECE_LIMIT` instructions, each giving
 its share of M and of h (differentiated from the group's own T), then the applied forces
-and one LDL^T solve; its stiff Newton matrix likewise, with the columns of the forces'
-rates and their solves in blocks. gcc compiles each piece as its own C function, and its
-time grows steeply with one function's size (its register allocator on one basic block):
-the (8,8) modes' ODE compiled in 117 s as one function at ``-O1`` and in 16 s as pieces,
-at ``-O3 -march=native`` (:data:`flexarm.codegen.FAST_LIMIT` applies to the largest
-piece), and its right-hand side costs 33 us instead of 62 us; the paper's arm's is the
-same speed (7.6 us) and compiles in 2.3 s instead of 7.4 s. The compiled ODE equals
-``parametric["ode"]`` to rounding.
+and one LDL^T solve; its stiff Newton matrix likewise (the groups' M alone, one LDL^T
+factorisation, the forces' rates and their solves in column blocks). gcc compiles each
+piece as its own C function, and its time grows steeply with one function's size (its
+register allocator on one basic block): the (8,8) modes' ODE compiled in 117 s as one
+function at ``-O1`` and in 16 s as pieces at ``-O3 -march=native``
+(:data:`flexarm.codegen.FAST_LIMIT` applies to the largest piece), and its right-hand side
+costs 35 us instead of 62 us; the paper's arm's costs the same (7.6-8.3 us against 7.9 us)
+and compiles in 2.6 s instead of 7.4 s. The forces and the solve are one piece each, and
+the solve grows as n^3: from about 48 coordinates it exceeds FAST_LIMIT and the whole
+library compiles at ``-O1``. Without a compiler the ODE is the one SX Function (faster on
+CasADi's VM). The compiled ODE equals ``parametric["ode"]`` to rounding.
 
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
 mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural
@@ -52,7 +55,7 @@ the modes that make the problem stiff are in it.
 
 import casadi as ca
 
-from .codegen import compile_function
+from .codegen import compile_function, compiler
 from .energies import build_energies
 
 __all__ = ["Equations", "JACOBIANS", "PIECE_LIMIT"]
@@ -162,7 +165,8 @@ class Equations:
     symbols : dict
         The SX symbols (q, qd, qdd, tau, p) and expressions (T, V, M the Hessian of T,
         rhs, qdd_expr = M^-1 rhs, and M_ode, qdd_ode: the assembled mass matrix and the
-        accelerations of the ODE, equal to M and qdd_expr to rounding).
+        accelerations of ``parametric["ode"]``, equal to M and qdd_expr to rounding; the
+        compiled ODE is composed of pieces equal to them to rounding).
 
     Notes
     -----
@@ -245,7 +249,7 @@ class Equations:
         stats = {}
         options = ({"enable_fd": True, "fd_method": "forward"} if jacobian == "differences"
                    else {"is_diff_in": diff_in})
-        # the ODE is the integrators' hot loop: compiled for this CPU when it is small
+        # the ODE is the integrators' hot loop: compiled for this CPU when its pieces are small
         # (codegen.FAST_FLAGS); the implicit residual also serves the NLPs, whose IPOPT
         # outcomes move with rounding, so it keeps the portable flags
         out = compile_function(fun, companions, options, stats, fast=kind == "ode")
@@ -293,8 +297,11 @@ class Equations:
 
     def _ode_pieces(self):
         """The SX Functions the compiled ODE is composed of (module notes): over contiguous
-        groups of the kinetic terms, ``(q, qd, p) -> (M_k packed, h_k)``; the applied forces
-        ``(q, qd, tau, p) -> Q - dV/dq``; and the LDL^T solve ``(M packed, r) -> M^-1 r``."""
+        groups of the kinetic terms, ``(q, qd, p) -> (M_k packed, h_k)`` and, for the stiff
+        Newton matrix, ``(q, p) -> M_k packed``; the applied forces ``(q, qd, tau, p) ->
+        Q - dV/dq``; and the LDL^T solve ``(M packed, r) -> M^-1 r``. A group's size is
+        estimated from its terms' own sizes, which count the motion they share once each,
+        so groups come out at about half of PIECE_LIMIT."""
         s = self.symbols
         q, qd, tau, p = s["q"], s["qd"], s["tau"], s["p"]
         n = self.nq
@@ -310,34 +317,29 @@ class Equations:
             energies.append(0.5 * ca.dot(f, W @ f))
             sizes.append(ca.Function("share", args, [masses[-1], bias(energies[-1])])
                          .n_instructions())
-        pieces = []
+        pieces, mass_pieces = [], []
         for k, (a, b) in enumerate(_groups(sizes, PIECE_LIMIT)):
             # h of the group's T (one reverse sweep through the motion its terms share)
             M = sum(masses[a:b], ca.SX(0))
             pieces.append(ca.Function(f"kinetic_{k}", args, [M, bias(sum(energies[a:b]))],
                                       {"cse": True}))
+            mass_pieces.append(ca.Function(f"mass_{k}", [q, p], [M], {"cse": True}))
         Q, dV = self._forces
         forces = ca.Function("forces", [q, qd, tau, p], [Q - dV], {"cse": True})
         packed = ca.SX.sym("M", n * (n + 1) // 2)
         r = ca.SX.sym("r", n)
         solve = ca.Function("solve", [packed, r], [_spd_solve(_unpacked(packed, n), r)],
                             {"cse": True})
-        return pieces, forces, solve
+        return pieces, mass_pieces, forces, solve
 
-    def _composed(self, pieces):
-        """MX symbols (x, tau, p), q, qd and the sums of the pieces' packed M and h."""
+    def _mx_symbols(self):
+        """MX symbols (x, tau, p) of a composed Function, and q, qd."""
         n = self.nq
         x = ca.MX.sym("x", 2 * n)
-        tau = ca.MX.sym("tau", self.ntau)
-        p = ca.MX.sym("p", self.symbols["p"].shape[0])
-        q, qd = x[:n], x[n:]
-        packed, h = 0, 0
-        for piece in pieces:
-            m_k, h_k = piece(q, qd, p)
-            packed, h = packed + m_k, h + h_k
-        return x, tau, p, q, qd, packed, h
+        return (x, ca.MX.sym("tau", self.ntau), ca.MX.sym("p", self.symbols["p"].shape[0]),
+                x[:n], x[n:])
 
-    def _stiff_companion(self, name, pieces):
+    def _stiff_companion(self, name, mass_pieces):
         """The stiff part of the ODE's Jacobian, composed of its pieces: the mass matrix, the
         stiffness dV/dq and the applied forces' rates (damping, inputs) exact, the velocity
         terms h(q, qd) and dM/dq left out. A Newton matrix for the integrators, not a
@@ -350,9 +352,8 @@ class Equations:
                        -ca.jacobian(Q, s["tau"]))
         packed_sym = ca.SX.sym("M", n * (n + 1) // 2)
         factor = ca.Function("ldl", [packed_sym], [_ldl(_unpacked(packed_sym, n))], {"cse": True})
-        # (the pieces' h goes unused here: M-only pieces would be more code to compile)
-        x, tau, p, q, qd, packed, _ = self._composed(pieces)
-        factors = factor(packed)
+        x, tau, p, q, qd = self._mx_symbols()
+        factors = factor(sum((piece(q, p) for piece in mass_pieces), 0))
         # the columns in blocks of about PIECE_LIMIT instructions, for their rates and for
         # their solves (about 2 n^2 each)
         args = [s["q"], s["qd"], s["tau"], s["p"]]
@@ -375,14 +376,21 @@ class Equations:
     def _compiled_ode(self, jacobian):
         # composed of pieces (module notes): gcc's time grows steeply with one C function's
         # size, not with their number
-        pieces, forces, solve = self._memo(("ode_pieces",), self._ode_pieces)
-        x, tau, p, q, qd, packed, h = self._composed(pieces)
-        xdot = ca.vertcat(qd, solve(packed, forces(q, qd, tau, p) - h))
+        if compiler() is None:  # on CasADi's VM one SX Function is faster than the pieces
+            return self._compile("ode", self.parametric["ode"], (), [True, True, False],
+                                 jacobian)
+        pieces, mass_pieces, forces, solve = self._memo(("ode_pieces",), self._ode_pieces)
         name = f"{self.name}_ode"
+        x, tau, p, q, qd = self._mx_symbols()
+        packed, h = 0, 0
+        for piece in pieces:
+            m_k, h_k = piece(q, qd, p)
+            packed, h = packed + m_k, h + h_k
+        xdot = ca.vertcat(qd, solve(packed, forces(q, qd, tau, p) - h))
         fun = ca.Function(name, [x, tau, p], [xdot], ["x", "tau", "p"], ["xdot"])
         companions = ()
         if jacobian == "stiff":
-            companions = (self._stiff_companion(name, pieces),)
+            companions = (self._stiff_companion(name, mass_pieces),)
         elif jacobian == "exact":
             s, n2 = self.symbols, 2 * self.nq
             A, B = self._state_jacobian()  # one SX Function: its AD shares the sweeps
