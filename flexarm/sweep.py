@@ -538,6 +538,8 @@ def _run_cases(model, controller, cases, out, rec, workers, executor, scheduler,
     finally:
         if bar is not None:
             bar.close()
+    if interrupted:  # the stopped workers' half-written temporaries (their cases are redone)
+        remove_stale_temporaries(cases_dir)
     # what is on disk counts: a worker may have finished a case we did not hear of
     for cid in by_id:
         if rows.get(cid) is None:
@@ -668,13 +670,24 @@ def _execute(todo, model, controller, rec, cases_dir, workers, executor, schedul
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _stop(pool):
+def _stop(pool, grace_s=2.0):
+    """Stop the pool's workers and wait for them (killed after ``grace_s``): none may still
+    be writing a case when the parent reports the finished ones."""
     procs = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         try:
             proc.terminate()
         except (OSError, AttributeError):
+            pass
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        try:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(1.0)
+        except (OSError, AttributeError, ValueError):
             pass
 
 

@@ -165,6 +165,9 @@ def test_ctrl_c_leaves_every_finished_case_usable_and_resume_completes(tmp_path)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err, err
+    # the stopped workers are gone and left no temporaries (CI once found one, a worker
+    # stopped mid-write, and took it for a case)
+    assert not list((out / "cases").glob(".*.tmp.*"))
     done = sorted(p.stem for p in (out / "cases").glob("*.json"))
     assert 3 <= len(done) < 48, (len(done), err)
     for stem in done:
