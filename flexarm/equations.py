@@ -35,7 +35,7 @@ rounding, so those NLPs and the designed gains stay the same to the bit.
 The compiled ODE is composed of pieces rather than compiled as one expression: the kinetic
 terms in contiguous groups of at most about :data:`PIECE_LIMIT` instructions, each giving
 its share of M and of h (differentiated from the group's own T), then the applied forces
-and one LDL^T solve; its stiff Newton matrix likewise (the groups' M alone, one LDL^T
+and one LDL^T solve; its stiff Newton matrix likewise (the groups' M, one LDL^T
 factorisation, the forces' rates and their solves in column blocks). gcc compiles each
 piece as its own C function, and its time grows steeply with one function's size (its
 register allocator on one basic block): the (8,8) modes' ODE compiled in 117 s as one
@@ -297,11 +297,10 @@ class Equations:
 
     def _ode_pieces(self):
         """The SX Functions the compiled ODE is composed of (module notes): over contiguous
-        groups of the kinetic terms, ``(q, qd, p) -> (M_k packed, h_k)`` and, for the stiff
-        Newton matrix, ``(q, p) -> M_k packed``; the applied forces ``(q, qd, tau, p) ->
-        Q - dV/dq``; and the LDL^T solve ``(M packed, r) -> M^-1 r``. A group's size is
-        estimated from its terms' own sizes, which count the motion they share once each,
-        so groups come out at about half of PIECE_LIMIT."""
+        groups of the kinetic terms, ``(q, qd, p) -> (M_k packed, h_k)``; the applied forces
+        ``(q, qd, tau, p) -> Q - dV/dq``; and the LDL^T solve ``(M packed, r) -> M^-1 r``.
+        A group's size is estimated from its terms' own sizes, which count the motion they
+        share once each, so groups come out at about half of PIECE_LIMIT."""
         s = self.symbols
         q, qd, tau, p = s["q"], s["qd"], s["tau"], s["p"]
         n = self.nq
@@ -317,20 +316,19 @@ class Equations:
             energies.append(0.5 * ca.dot(f, W @ f))
             sizes.append(ca.Function("share", args, [masses[-1], bias(energies[-1])])
                          .n_instructions())
-        pieces, mass_pieces = [], []
+        pieces = []
         for k, (a, b) in enumerate(_groups(sizes, PIECE_LIMIT)):
             # h of the group's T (one reverse sweep through the motion its terms share)
             M = sum(masses[a:b], ca.SX(0))
             pieces.append(ca.Function(f"kinetic_{k}", args, [M, bias(sum(energies[a:b]))],
                                       {"cse": True}))
-            mass_pieces.append(ca.Function(f"mass_{k}", [q, p], [M], {"cse": True}))
         Q, dV = self._forces
         forces = ca.Function("forces", [q, qd, tau, p], [Q - dV], {"cse": True})
         packed = ca.SX.sym("M", n * (n + 1) // 2)
         r = ca.SX.sym("r", n)
         solve = ca.Function("solve", [packed, r], [_spd_solve(_unpacked(packed, n), r)],
                             {"cse": True})
-        return pieces, mass_pieces, forces, solve
+        return pieces, forces, solve
 
     def _mx_symbols(self):
         """MX symbols (x, tau, p) of a composed Function, and q, qd."""
@@ -339,7 +337,7 @@ class Equations:
         return (x, ca.MX.sym("tau", self.ntau), ca.MX.sym("p", self.symbols["p"].shape[0]),
                 x[:n], x[n:])
 
-    def _stiff_companion(self, name, mass_pieces):
+    def _stiff_companion(self, name, pieces):
         """The stiff part of the ODE's Jacobian, composed of its pieces: the mass matrix, the
         stiffness dV/dq and the applied forces' rates (damping, inputs) exact, the velocity
         terms h(q, qd) and dM/dq left out. A Newton matrix for the integrators, not a
@@ -352,8 +350,10 @@ class Equations:
                        -ca.jacobian(Q, s["tau"]))
         packed_sym = ca.SX.sym("M", n * (n + 1) // 2)
         factor = ca.Function("ldl", [packed_sym], [_ldl(_unpacked(packed_sym, n))], {"cse": True})
+        # the kinetic pieces' h goes unused: M-only pieces measured slower on (8,8) modes
+        # (214 against 170 us per Newton matrix), 3 % faster on the paper's arm
         x, tau, p, q, qd = self._mx_symbols()
-        factors = factor(sum((piece(q, p) for piece in mass_pieces), 0))
+        factors = factor(sum((piece(q, qd, p)[0] for piece in pieces), 0))
         # the columns in blocks of about PIECE_LIMIT instructions, for their rates and for
         # their solves (about 2 n^2 each)
         args = [s["q"], s["qd"], s["tau"], s["p"]]
@@ -379,7 +379,7 @@ class Equations:
         if compiler() is None:  # on CasADi's VM one SX Function is faster than the pieces
             return self._compile("ode", self.parametric["ode"], (), [True, True, False],
                                  jacobian)
-        pieces, mass_pieces, forces, solve = self._memo(("ode_pieces",), self._ode_pieces)
+        pieces, forces, solve = self._memo(("ode_pieces",), self._ode_pieces)
         name = f"{self.name}_ode"
         x, tau, p, q, qd = self._mx_symbols()
         packed, h = 0, 0
@@ -390,7 +390,7 @@ class Equations:
         fun = ca.Function(name, [x, tau, p], [xdot], ["x", "tau", "p"], ["xdot"])
         companions = ()
         if jacobian == "stiff":
-            companions = (self._stiff_companion(name, mass_pieces),)
+            companions = (self._stiff_companion(name, pieces),)
         elif jacobian == "exact":
             s, n2 = self.symbols, 2 * self.nq
             A, B = self._state_jacobian()  # one SX Function: its AD shares the sweeps
