@@ -205,10 +205,11 @@ class Equations:
         acc = _spd_solve(M, rhs)
         # the ODE (the integrators' hot loop) solves with M assembled as sum A^T W A
         # (module notes): the Hessian of T to rounding, in half its operations
-        M_ode = ca.SX.zeros(nq, nq)
+        shares = []  # each kinetic term's share A^T W A (the compiled ODE's pieces sum them)
         for f, W in en.kinetic_terms:
             A = ca.jacobian(f, qd)
-            M_ode += A.T @ W @ A
+            shares.append(A.T @ W @ A)
+        M_ode = sum(shares, ca.SX.zeros(nq, nq))
         M_ode = 0.5 * (M_ode + M_ode.T)
         acc_ode = _spd_solve(M_ode, rhs)
         x = ca.vertcat(q, qd)
@@ -234,7 +235,8 @@ class Equations:
         self.flexible_index = list(fi)
         self.parameter_names = list(chain.params.names)
         self._forces = (Q, dV)  # the applied forces and the potential's gradient
-        self._kinetic_terms = en.kinetic_terms
+        # (f, W, A^T W A) of each kinetic term
+        self._kinetic_terms = [(f, W, M) for (f, W), M in zip(en.kinetic_terms, shares)]
         self._products = {}
         self._stats = {}
 
@@ -310,9 +312,8 @@ class Equations:
             return ca.jtimes(ca.gradient(T, qd), q, qd) - ca.gradient(T, q)
 
         masses, energies, sizes = [], [], []  # each kinetic term's M_k (packed) and T_k
-        for f, W in self._kinetic_terms:
-            A = ca.jacobian(f, qd)
-            masses.append(_packed(A.T @ W @ A))
+        for f, W, share in self._kinetic_terms:
+            masses.append(_packed(share))
             energies.append(0.5 * ca.dot(f, W @ f))
             sizes.append(ca.Function("share", args, [masses[-1], bias(energies[-1])])
                          .n_instructions())

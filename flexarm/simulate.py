@@ -3,10 +3,10 @@
 The state is [q; qd; xc; tau_d] with xc the controller's own states and tau_d the drives'
 outputs (only when they are rate limited). A continuous law is part of the ODE that CVODES
 (BDF, or Adams when no mode is damped; Newton) or IDAS (the implicit DAE
-M(q) qdd - rhs = 0, qdd algebraic) integrates, with no Python call per step. A sampled law (``controller.sample_time``, or a Python callable) is
-evaluated every sample and held (zero-order hold), its states advanced by forward Euler (an
-observer's instead integrated with the plant, its measurement held), and the plant
-integrated by CVODES between samples.
+M(q) qdd - rhs = 0, qdd algebraic) integrates, with no Python call per step. A sampled law
+(``controller.sample_time``, or a Python callable) is evaluated every sample and held
+(zero-order hold), its states advanced by forward Euler (an observer's instead integrated
+with the plant, its measurement held), and the plant integrated by CVODES between samples.
 
 Drives saturate at ``limits["tau"]`` and, with ``limits["rate"]``, slew at most that fast:
 a continuous loop models the drive as a first-order current loop of ``DRIVE_TIME_CONSTANT``
