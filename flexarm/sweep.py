@@ -14,6 +14,7 @@ recomputed. ``out/summary.csv`` and ``out/sweep.json`` are rewritten atomically 
 from what is on disk. One sweep runs in a folder at a time (a lock file).
 """
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -521,6 +522,7 @@ def _run_cases(model, controller, cases, out, rec, workers, executor, scheduler,
         for row in running:
             if "_worker_died" in row:
                 died = row["_worker_died"]
+                running.close()  # stop the rest of the pool or cluster now
                 break
             rows[row["case_id"]] = dict(row, reused=False)
             failures += row["status"] != "ok"
@@ -663,9 +665,7 @@ def _execute(todo, model, controller, rec, cases_dir, workers, executor, schedul
         raise
     except BrokenProcessPool:
         _stop(pool)
-        yield {"_worker_died": "a worker process died (killed by the operating system or out "
-                               "of memory) before these cases finished; run the sweep again "
-                               "to resume"}
+        yield {"_worker_died": _DEAD_WORKER}
     finally:
         pool.shutdown(wait=False, cancel_futures=True)
 
@@ -700,38 +700,118 @@ def _execute_dask(args, scheduler, local_workers):
     import signal
 
     cluster = None
-    try:
-        if scheduler:
-            try:
-                client = Client(scheduler, timeout="10s")
-            except (OSError, TimeoutError) as exc:
-                raise SweepError(f"cannot reach the Dask scheduler at {scheduler} ({exc}).") from None
-        else:
-            # the local workers inherit an ignored SIGINT: Ctrl-C is the parent's to handle
-            # (it closes the cluster), not a KeyboardInterrupt traceback in every worker
-            previous = signal.getsignal(signal.SIGINT)
-            main = threading.current_thread() is threading.main_thread()
-            if main:
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-            try:
-                cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
-                                       processes=True, dashboard_address=None,
-                                       silence_logs=logging.ERROR)
-            finally:
+    with _quiet_after_interrupt():  # from the first Dask call to the cluster's close
+        try:
+            if scheduler:
+                try:
+                    client = Client(scheduler, timeout="10s")
+                except (OSError, TimeoutError) as exc:
+                    raise SweepError(f"cannot reach the Dask scheduler at {scheduler} "
+                                     f"({exc}).") from None
+            else:
+                # the local workers inherit an ignored SIGINT: Ctrl-C is the parent's to
+                # handle (it closes the cluster), not a KeyboardInterrupt traceback in every
+                # worker. Their logs show CRITICAL only: a worker whose heartbeat meets the
+                # closing scheduler logs a traceback at ERROR (seen at a Ctrl-C), while a
+                # case's failure reaches the user as its row and a dead worker as a message
+                previous = signal.getsignal(signal.SIGINT)
+                main = threading.current_thread() is threading.main_thread()
                 if main:
-                    signal.signal(signal.SIGINT, previous)
-            client = Client(cluster)
-        with client:
-            futures = [client.submit(run_case, *a, pure=False) for a in args]
-            for fut in dask_completed(futures):
-                yield fut.result()
-    except (KeyboardInterrupt, GeneratorExit):
-        for name in ("distributed", "tornado", "asyncio"):
-            logging.getLogger(name).setLevel(logging.CRITICAL)
-        raise
+                    signal.signal(signal.SIGINT, signal.SIG_IGN)
+                try:
+                    cluster = LocalCluster(n_workers=local_workers or 2, threads_per_worker=1,
+                                           processes=True, dashboard_address=None,
+                                           silence_logs=logging.CRITICAL)
+                finally:
+                    if main:
+                        signal.signal(signal.SIGINT, previous)
+                client = Client(cluster)
+            with client:
+                futures = [client.submit(run_case, *a, pure=False) for a in args]
+                yield from _dask_rows(dask_completed(futures, with_results=True,
+                                                     raise_errors=False), cluster)
+        except (KeyboardInterrupt, GeneratorExit):
+            _silence_dask_logs()  # the caller closing the generator: the shutdown's noise
+            raise
+        finally:
+            if cluster is not None:
+                cluster.close()
+
+
+_DEAD_WORKER = ("a worker process died (killed by the operating system or out of memory) "
+                "before these cases finished; run the sweep again to resume")
+
+
+def _dask_rows(completed, cluster, poll_s=0.05):
+    """The rows of a Dask run as they finish (``completed``: an ``as_completed`` with
+    results); a ``_worker_died`` row, as from the process pool, when Dask gave up on a case
+    whose workers died (its ``KilledWorker``: by default after three deaths; the cases of one
+    death are retried on a restarted worker) or when every worker of the local
+    ``cluster`` is gone for good (its nannies closed: they stop restarting a worker killed
+    while it starts, and the scheduler would then wait for a worker for ever). A remote
+    cluster is waited for: its workers may join later."""
+    from dask.distributed import KilledWorker
+
+    while not completed.is_empty():
+        batch = completed.next_batch(block=False)
+        for fut, result in batch:
+            if fut.status != "error":
+                yield result
+                continue
+            exc = result[1]
+            if isinstance(exc, KilledWorker):
+                yield {"_worker_died": _DEAD_WORKER}
+                return
+            raise exc
+        if not batch:
+            if cluster is not None and not _local_workers_alive(cluster):
+                yield {"_worker_died": _DEAD_WORKER}
+                return
+            time.sleep(poll_s)  # Python-level wait: a Ctrl-C lands here, not in Dask's sync
+
+
+def _local_workers_alive(cluster):
+    """False when every nanny of a local Dask cluster has closed or failed."""
+    gone = {"closing", "closed", "failed"}
+    return any(getattr(w.status, "value", "running") not in gone
+               for w in list(cluster.workers.values()))
+
+
+def _silence_dask_logs():
+    import logging
+
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
+@contextlib.contextmanager
+def _quiet_after_interrupt():
+    """Silence Dask's and tornado's loggers in the SIGINT handler itself, before any code sees
+    the ``KeyboardInterrupt``: distributed's ``sync`` answers it by scheduling a cancel on its
+    event-loop thread, which (distributed 2026.11, when the interrupt lands before the
+    awaited future exists) fails with a NameError that tornado logs as a traceback; silenced
+    only after the interrupt reached this module, the log raced the silencing (seen in CI).
+    The loggers stay silenced afterwards, as they were before this handler: the interrupt
+    ends the sweep (and, from the command line, the process)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGINT)
+    if not callable(previous):  # ignored or the default action: nothing is raised here
+        yield
+        return
+
+    def handler(signum, frame):
+        _silence_dask_logs()
+        previous(signum, frame)
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
     finally:
-        if cluster is not None:
-            cluster.close()
+        signal.signal(signal.SIGINT, previous)
 
 
 def _fmt(v):

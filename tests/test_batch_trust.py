@@ -338,6 +338,67 @@ def test_a_worker_killed_by_the_os_is_reported_and_the_finished_cases_kept(tmp_p
     assert json.loads((out / "sweep.json").read_text())["worker_died"]
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_dask_worker_killed_mid_case_is_reported_and_the_finished_cases_kept(tmp_path):
+    """Before: Dask's KilledWorker came out of the sweep as a traceback. With
+    ``allowed-failures=0`` the scheduler gives up on the cases the killed worker held at
+    once (the default, 3, retries them on the restarted worker)."""
+    out = tmp_path / "run"
+    env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")
+    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", "--grid",
+                             "payload.mass=0.1:0.5:60", "--tf", "3", "--dask-local", "2",
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "cases").glob("*.json"))) < 2:
+        time.sleep(0.1)
+    workers = [c for c in _children(proc.pid)  # not multiprocessing's resource tracker
+               if b"resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes()]
+    os.kill(workers[0], signal.SIGKILL)
+    stdout, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    assert "Traceback" not in err and "worker process died" in stdout, (stdout, err)
+    done = list((out / "cases").glob("*.json"))
+    assert 2 <= len(done) < 60
+    assert len(summary(out)) == len(done)
+    assert json.loads((out / "sweep.json").read_text())["worker_died"]
+
+
+def test_a_local_dask_cluster_whose_nannies_all_closed_ends_the_sweep_instead_of_waiting():
+    """Before: workers killed while they started made their nannies close, and the sweep
+    waited for a worker for ever (found killing the workers every 0.4 s). The nannies'
+    states are faked: the real sequence depends on where each kill lands. While one nanny
+    still runs, the rows wait (here: 20 empty polls) for the case that finishes."""
+    from types import SimpleNamespace
+
+    from distributed.core import Status
+
+    from flexarm.sweep import _dask_rows
+
+    class FinishesAfter:
+        def __init__(self, polls):
+            self.polls, self.left = polls, 1
+
+        def is_empty(self):
+            return not self.left
+
+        def next_batch(self, block):
+            self.polls -= 1
+            if self.polls >= 0:
+                return []
+            self.left = 0
+            return [(SimpleNamespace(status="finished"), {"case_id": "a", "status": "ok"})]
+
+    def cluster(*states):
+        return SimpleNamespace(workers={i: SimpleNamespace(status=s)
+                                        for i, s in enumerate(states)})
+
+    dead = list(_dask_rows(FinishesAfter(20), cluster(Status.closed, Status.failed), 0.0))
+    assert len(dead) == 1 and "worker process died" in dead[0]["_worker_died"]
+    alive = list(_dask_rows(FinishesAfter(20), cluster(Status.closed, Status.running), 0.0))
+    assert alive == [{"case_id": "a", "status": "ok"}]
+
+
 # ---------------------------------------------------------------- 4. interrupts
 def _interrupt_after(seconds):
     import threading
@@ -517,6 +578,36 @@ def test_ctrl_c_of_a_dask_local_sweep_prints_no_worker_tracebacks(tmp_path):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert len(summary(out)) == len(list((out / "cases").glob("*.json"))) >= 2
+
+
+def test_the_dask_logs_are_silenced_before_any_code_sees_the_ctrl_c():
+    """CI: distributed's ``sync`` answers a KeyboardInterrupt by scheduling a cancel on its
+    loop thread, whose NameError tornado logged as a traceback before the sweep's ``except``
+    had silenced the loggers. The silencing must happen in the SIGINT handler: the first
+    code to see the interrupt (here the ``except``, there distributed's) finds the loggers
+    quiet already. Fails when the silencing is moved back into the except clause."""
+    import logging
+
+    from flexarm.sweep import _quiet_after_interrupt
+
+    names = ("distributed", "tornado", "asyncio")
+    saved = {n: logging.getLogger(n).level for n in names}
+    try:
+        for n in names:
+            logging.getLogger(n).setLevel(logging.NOTSET)
+        seen = None
+        with _quiet_after_interrupt():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)  # the handler runs at the next bytecode; never 5 s
+            except KeyboardInterrupt:
+                seen = [logging.getLogger(n).isEnabledFor(logging.ERROR)
+                        for n in ("tornado.application", "distributed.scheduler", "asyncio")]
+        assert seen == [False, False, False]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    finally:
+        for n, level in saved.items():
+            logging.getLogger(n).setLevel(level)
 
 
 @pytest.mark.slow
