@@ -778,9 +778,15 @@ def _local_workers_alive(cluster):
 
 
 def _silence_dask_logs():
+    """Dask's, tornado's and asyncio's loggers to CRITICAL, each one that has a level of its
+    own too: distributed's logging configuration sets ``tornado.application`` to ERROR, which
+    the parent ``tornado`` logger's level does not override."""
     import logging
 
-    for name in ("distributed", "tornado", "asyncio"):
+    prefixes = ("distributed", "tornado", "asyncio")
+    names = [n for n in list(logging.root.manager.loggerDict)
+             if n.split(".")[0] in prefixes] + list(prefixes)
+    for name in names:
         logging.getLogger(name).setLevel(logging.CRITICAL)
 
 

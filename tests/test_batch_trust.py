@@ -585,25 +585,30 @@ def test_the_dask_logs_are_silenced_before_any_code_sees_the_ctrl_c():
     loop thread, whose NameError tornado logged as a traceback before the sweep's ``except``
     had silenced the loggers. The silencing must happen in the SIGINT handler: the first
     code to see the interrupt (here the ``except``, there distributed's) finds the loggers
-    quiet already. Fails when the silencing is moved back into the except clause."""
+    quiet already. Fails when the silencing is moved back into the except clause, and when
+    it sets only the top loggers' levels: importing distributed gives
+    ``tornado.application`` a level (ERROR) of its own, as it had in the CLI."""
     import logging
+
+    import distributed  # noqa: F401  (its logging configuration, as in a Dask sweep)
 
     from flexarm.sweep import _quiet_after_interrupt
 
-    names = ("distributed", "tornado", "asyncio")
-    saved = {n: logging.getLogger(n).level for n in names}
+    loggers = ("tornado.application", "distributed.scheduler", "distributed.client",
+               "asyncio")
+    touched = [n for n in list(logging.root.manager.loggerDict)
+               if n.split(".")[0] in ("distributed", "tornado", "asyncio")]
+    saved = {n: logging.getLogger(n).level for n in touched + list(loggers)}
     try:
-        for n in names:
-            logging.getLogger(n).setLevel(logging.NOTSET)
+        assert logging.getLogger("tornado.application").isEnabledFor(logging.ERROR)
         seen = None
         with _quiet_after_interrupt():
             try:
                 os.kill(os.getpid(), signal.SIGINT)
                 time.sleep(5)  # the handler runs at the next bytecode; never 5 s
             except KeyboardInterrupt:
-                seen = [logging.getLogger(n).isEnabledFor(logging.ERROR)
-                        for n in ("tornado.application", "distributed.scheduler", "asyncio")]
-        assert seen == [False, False, False]
+                seen = {n: logging.getLogger(n).isEnabledFor(logging.ERROR) for n in loggers}
+        assert seen == dict.fromkeys(loggers, False)
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
     finally:
         for n, level in saved.items():
