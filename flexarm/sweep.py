@@ -730,9 +730,6 @@ def _execute_dask(args, scheduler, local_workers):
                 futures = [client.submit(run_case, *a, pure=False) for a in args]
                 yield from _dask_rows(dask_completed(futures, with_results=True,
                                                      raise_errors=False), cluster)
-        except (KeyboardInterrupt, GeneratorExit):
-            _silence_dask_logs()  # the caller closing the generator: the shutdown's noise
-            raise
         finally:
             if cluster is not None:
                 cluster.close()
@@ -749,16 +746,21 @@ def _dask_rows(completed, cluster, poll_s=0.05):
     death are retried on a restarted worker) or when every worker of the local
     ``cluster`` is gone for good (its nannies closed: they stop restarting a worker killed
     while it starts, and the scheduler would then wait for a worker for ever). A remote
-    cluster is waited for: its workers may join later."""
+    cluster is waited for: its workers may join later. Cancelled cases (the client lost its
+    scheduler, which cancels every future) end the run likewise, with Dask's reason."""
     from dask.distributed import KilledWorker
 
     while not completed.is_empty():
         batch = completed.next_batch(block=False)
         for fut, result in batch:
-            if fut.status != "error":
+            if fut.status == "finished":
                 yield result
                 continue
-            exc = result[1]
+            if fut.status == "cancelled":  # result: the CancelledError
+                yield {"_worker_died": f"Dask cancelled the cases not finished ({result}); "
+                                       "run the sweep again to resume"}
+                return
+            exc = result[1]  # an error: (type, exception, traceback)
             if isinstance(exc, KilledWorker):
                 yield {"_worker_died": _DEAD_WORKER}
                 return
@@ -797,8 +799,9 @@ def _quiet_after_interrupt():
     event-loop thread, which (distributed 2026.11, when the interrupt lands before the
     awaited future exists) fails with a NameError that tornado logs as a traceback; silenced
     only after the interrupt reached this module, the log raced the silencing (seen in CI).
-    The loggers stay silenced afterwards, as they were before this handler: the interrupt
-    ends the sweep (and, from the command line, the process)."""
+    After an interrupt the loggers stay silenced, as they were before this handler: the
+    interrupt ends the sweep (and, from the command line, the process); a run that was not
+    interrupted leaves them as they were."""
     import signal
 
     if threading.current_thread() is not threading.main_thread():
@@ -811,13 +814,20 @@ def _quiet_after_interrupt():
 
     def handler(signum, frame):
         _silence_dask_logs()
+        # a second Ctrl-C is ignored while the cluster closes and the summary is written
+        # (the sweep's caller gets its own handler back at the end, see _run)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         previous(signum, frame)
 
     signal.signal(signal.SIGINT, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        # only this handler is undone: a SIG_IGN set after a Ctrl-C (here or by the caller)
+        # stays; a generator collected in another thread cannot set handlers
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is handler):
+            signal.signal(signal.SIGINT, previous)
 
 
 def _fmt(v):

@@ -399,6 +399,34 @@ def test_a_local_dask_cluster_whose_nannies_all_closed_ends_the_sweep_instead_of
     assert alive == [{"case_id": "a", "status": "ok"}]
 
 
+def test_cancelled_dask_cases_end_the_sweep_with_dasks_reason_not_a_type_error():
+    """Review: a client that lost its scheduler cancels every future; as_completed hands
+    them back with status "cancelled" and the CancelledError as the result, which was
+    yielded as a row (a TypeError in the sweep's loop)."""
+    from types import SimpleNamespace
+
+    from distributed.client import FutureCancelledError
+
+    from flexarm.sweep import _dask_rows
+
+    error = FutureCancelledError("run_case-1", reason="scheduler-connection-lost")
+
+    class Cancelled:
+        left = 1
+
+        def is_empty(self):
+            return not self.left
+
+        def next_batch(self, block):
+            self.left = 0
+            return [(SimpleNamespace(status="finished"), {"case_id": "a", "status": "ok"}),
+                    (SimpleNamespace(status="cancelled"), error)]
+
+    rows = list(_dask_rows(Cancelled(), None, 0.0))
+    assert rows[0] == {"case_id": "a", "status": "ok"}
+    assert "scheduler-connection-lost" in rows[1]["_worker_died"] and len(rows) == 2
+
+
 # ---------------------------------------------------------------- 4. interrupts
 def _interrupt_after(seconds):
     import threading
@@ -609,10 +637,34 @@ def test_the_dask_logs_are_silenced_before_any_code_sees_the_ctrl_c():
             except KeyboardInterrupt:
                 seen = {n: logging.getLogger(n).isEnabledFor(logging.ERROR) for n in loggers}
         assert seen == dict.fromkeys(loggers, False)
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+        # a second Ctrl-C is ignored while the cluster closes (the sweep's _run restores the
+        # caller's handler at its end)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         for n, level in saved.items():
             logging.getLogger(n).setLevel(level)
+
+
+def test_a_dask_run_that_was_not_interrupted_leaves_the_handlers_and_the_loggers_alone():
+    """Review: closing the run after a worker died silenced the loggers (asyncio's too, in
+    the caller's process for good), and the close put back the handler it had saved over a
+    SIG_IGN the sweep had set after a Ctrl-C elsewhere."""
+    import logging
+
+    from flexarm.sweep import _quiet_after_interrupt
+
+    levels = {n: logging.getLogger(n).level for n in ("tornado.application", "asyncio")}
+    with _quiet_after_interrupt():
+        assert signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert {n: logging.getLogger(n).level for n in levels} == levels
+    try:
+        with _quiet_after_interrupt():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep, after a Ctrl-C
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.mark.slow
