@@ -276,6 +276,18 @@ def test_a_lock_of_a_dead_process_is_taken_over_and_wait_waits(tmp_path):
     assert 0.3 < waited < 30
 
 
+def _sweep_running(out, options, cases=2, **popen):
+    """A ``flexarm sweep OPTIONS --out OUT`` process, returned once ``cases`` of its cases
+    are on disk (or after 120 s)."""
+    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", *options, "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **popen)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "cases").glob("*.json"))) < cases:
+        time.sleep(0.1)
+    return proc
+
+
 def _children(pid):
     out = []
     for status in Path("/proc").glob("[0-9]*/status"):
@@ -301,13 +313,8 @@ def _alive(pid):
 def test_pool_workers_end_when_their_parent_dies(tmp_path, sig):
     """Before: after SIGKILL (or SIGTERM) of a sweep's parent both pool workers lived on."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", "--grid",
-                             "payload.mass=0.1:0.5:40", "--tf", "2", "--workers", "2", "--out",
-                             str(out), "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 120
-    workers = []
-    while time.time() < deadline and not list((out / "cases").glob("*.json")):
-        time.sleep(0.1)
+    proc = _sweep_running(out, ["--grid", "payload.mass=0.1:0.5:40", "--tf", "2", "--workers",
+                                "2", "--json"], cases=1)
     workers = _children(proc.pid)
     assert len(workers) >= 2, workers
     proc.send_signal(sig)
@@ -322,12 +329,8 @@ def test_pool_workers_end_when_their_parent_dies(tmp_path, sig):
 def test_a_worker_killed_by_the_os_is_reported_and_the_finished_cases_kept(tmp_path):
     """Before: BrokenProcessPool became a bad-input error and the summary was not rewritten."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", "--grid",
-                             "payload.mass=0.1:0.5:40", "--tf", "2", "--workers", "2", "--out",
-                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and len(list((out / "cases").glob("*.json"))) < 2:
-        time.sleep(0.1)
+    proc = _sweep_running(out, ["--grid", "payload.mass=0.1:0.5:40", "--tf", "2", "--workers",
+                                "2"])
     os.kill(_children(proc.pid)[0], signal.SIGKILL)
     stdout, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err
@@ -345,13 +348,8 @@ def test_a_dask_worker_killed_mid_case_is_reported_and_the_finished_cases_kept(t
     once (the default, 3, retries them on the restarted worker)."""
     out = tmp_path / "run"
     env = dict(os.environ, DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")
-    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", "--grid",
-                             "payload.mass=0.1:0.5:60", "--tf", "3", "--dask-local", "2",
-                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
-    deadline = time.time() + 120
-    while time.time() < deadline and len(list((out / "cases").glob("*.json"))) < 2:
-        time.sleep(0.1)
+    proc = _sweep_running(out, ["--grid", "payload.mass=0.1:0.5:60", "--tf", "3",
+                                "--dask-local", "2"], env=env)
     workers = [c for c in _children(proc.pid)  # not multiprocessing's resource tracker
                if b"resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes()]
     os.kill(workers[0], signal.SIGKILL)
@@ -594,13 +592,8 @@ def test_ctrl_c_of_a_dask_local_sweep_prints_no_worker_tracebacks(tmp_path):
     """Before: Ctrl-C (SIGINT to the terminal's process group) printed KeyboardInterrupt
     tracebacks from every local Dask worker."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "flexarm.cli", "sweep", "--grid",
-                             "payload.mass=0.1:0.5:60", "--tf", "3", "--dask-local", "2",
-                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and len(list((out / "cases").glob("*.json"))) < 2:
-        time.sleep(0.1)
+    proc = _sweep_running(out, ["--grid", "payload.mass=0.1:0.5:60", "--tf", "3",
+                                "--dask-local", "2"], start_new_session=True)
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: parent and workers
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
