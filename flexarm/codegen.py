@@ -6,19 +6,28 @@ flexarm says so once. A compiled library is cached under ``FLEXARM_CACHE`` (defa
 ``~/.cache/flexarm``), keyed by the Function's serialised form, the compiler flags and the
 CasADi version, so the compilation is paid once per model and machine.
 
-Most Functions compile at ``-O1``: the per-point derivatives are hundreds of thousands of
-instructions, and gcc's time grows steeply with the optimisation level on code that size.
-A hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles for
-this machine's CPU at ``-O3 -march=native`` (FMA and vector instructions), its library then
-keyed by the CPU as well; measured on the paper's arm, the PTP's integration 0.131 ->
-0.109 s (5920 -> 5682 steps, the same run to 1.3e-7). gcc's time grows steeply with the
-size of one C function, not with their number (the (8,8) modes' ODE as one function: 828 s
-at ``-O3``, 117 s at ``-O1``), so ``-O3`` is given only to libraries whose largest SX
-Function has at most :data:`FAST_LIMIT` instructions (:func:`largest_piece`), and the
-ODE is composed of small pieces (:mod:`flexarm.equations`). ``-flto=auto`` compiles those
-pieces in parallel when ``make`` is on the PATH, serially otherwise (the (8,8) ODE with its
-Newton matrix 47 -> 25 s on 2 cores, at the same speed); a compiler that refuses it gets
-the same flags without it.
+Every Function compiles at ``-Og -march=native -ffp-contract=off`` (:data:`FLAGS`): gcc's
+``-Og`` pipeline skips the passes whose time explodes on straight-line code of hundreds of
+thousands of instructions, and for this CPU (more registers, its library keyed by the CPU)
+its register allocator has less to do. Measured on the spherical arm against the former
+``-O1``: the per-point Hessian (439k instructions) 97 -> 42 s to compile, 552 -> 511 us per
+evaluation; the per-point Jacobian 23 -> 11 s; the ODE's exact Jacobian 174 -> 75 us and its
+library 123 -> 12 s. Without floating-point contraction (FMA) and, as always without
+``-ffast-math``, without reassociation, the values are CasADi's virtual machine's to the bit
+(measured on all three), so the optimisation problems, whose IPOPT paths move with
+rounding, see the same numbers compiled or not. A compiler that refuses ``-march=native``
+gets :data:`PORTABLE_FLAGS`.
+
+A hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles at
+``-O3 -march=native`` with contraction (FMA) and vector instructions (:data:`FAST_FLAGS`);
+measured on the paper's arm, the PTP's integration 0.131 -> 0.109 s (5920 -> 5682 steps, the
+same run to 1.3e-7). gcc's time at ``-O3`` grows steeply with the size of one C function, not
+with their number (the (8,8) modes' ODE as one function: 828 s), so it is given only to
+libraries whose largest SX Function has at most :data:`FAST_LIMIT` instructions
+(:func:`largest_piece`), and the ODE is composed of small pieces (:mod:`flexarm.equations`).
+``-flto=auto`` compiles those pieces in parallel when ``make`` is on the PATH, serially
+otherwise (the (8,8) ODE with its Newton matrix 47 -> 25 s on 2 cores, at the same speed); a
+compiler that refuses it gets the same flags without it.
 """
 
 import hashlib
@@ -28,21 +37,25 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "FLAGS", "FAST_FLAGS",
-           "FAST_LIMIT"]
+__all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "FLAGS",
+           "PORTABLE_FLAGS", "FAST_FLAGS", "FAST_LIMIT"]
 
-#: gcc flags of every compiled Function
-FLAGS = ["-O1", "-fPIC", "-shared"]
+#: gcc flags of every compiled Function: for this CPU, without contraction (CasADi's VM's values)
+FLAGS = ["-Og", "-march=native", "-ffp-contract=off", "-fPIC", "-shared"]
+#: :data:`FLAGS` for a compiler that refuses ``-march=native``
+PORTABLE_FLAGS = ["-Og", "-fPIC", "-shared"]
 #: gcc flags of a hot Function (``fast=True``): optimised for this machine's CPU
 FAST_FLAGS = ["-O3", "-march=native", "-flto=auto", "-fPIC", "-shared"]
 #: the largest SX Function (instructions on CasADi's VM) of a library given FAST_FLAGS
 FAST_LIMIT = 60_000
 _SCHEME = 3  # bump when the generated code changes for the same Function
+_CASADI = threading.Lock()  # CasADi's objects are not thread-safe; gcc runs outside it
 _warned = set()
 
 
@@ -111,8 +124,8 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
     fast : bool
         A hot Function: :data:`FAST_FLAGS` when none of the SX Functions in the library has
         more than :data:`FAST_LIMIT` instructions (:func:`largest_piece`), without
-        ``-flto=auto`` if the compiler refuses it; :data:`FLAGS` otherwise, and if the
-        compiler refuses ``-march=native``.
+        ``-flto=auto`` if the compiler refuses it; :data:`FLAGS` otherwise. Any Function
+        gets :data:`PORTABLE_FLAGS` if the compiler refuses ``-march=native``.
 
     Returns
     -------
@@ -127,54 +140,60 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
         _say("nocc", "no C compiler found (or FLEXARM_CODEGEN=0): running on CasADi's virtual "
                      "machine, slower but the same numbers.")
         return fun
+    tries = [FLAGS]
     if fast and largest_piece((fun, *companions)) <= FAST_LIMIT:
         # a compiler that refuses link-time optimisation still gets -O3 for this CPU
-        for flags in (FAST_FLAGS, [f for f in FAST_FLAGS if not f.startswith("-flto")]):
-            out = _compile(fun, companions, options, stats, cc, flags, quiet=True)
-            if out is not None:
-                return out
-    out = _compile(fun, companions, options, stats, cc, FLAGS, quiet=False)
+        tries = [FAST_FLAGS, [f for f in FAST_FLAGS if not f.startswith("-flto")]] + tries
+    for flags in tries:
+        out = _compile(fun, companions, options, stats, cc, flags, quiet=True)
+        if out is not None:
+            return out
+    out = _compile(fun, companions, options, stats, cc, PORTABLE_FLAGS, quiet=False)
     return fun if out is None else out
 
 
 def _compile(fun, companions, options, stats, cc, flags, quiet):
     """The loaded library of ``fun`` built with ``flags`` (from the cache when there), or
-    None when the compiler failed (said once unless ``quiet``)."""
-    key = hashlib.sha256()
-    for f in (fun, *companions):
-        key.update(f.serialize().encode())
-    key.update(repr((_SCHEME, flags, ca.__version__, cc)).encode())
-    if "-march=native" in flags:
-        key.update(_cpu().encode())
-    name = fun.name()
-    lib = cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
-    if lib.exists():
-        stats.update(cached=True, compiled=True, library=str(lib), flags=" ".join(flags))
-        return ca.external(name, str(lib), options)
+    None when the compiler failed (said once unless ``quiet``). Safe to call from several
+    threads: CasADi is called under :data:`_CASADI`, the compiler outside it."""
+    with _CASADI:
+        key = hashlib.sha256()
+        for f in (fun, *companions):
+            key.update(f.serialize().encode())
+        key.update(repr((_SCHEME, flags, ca.__version__, cc)).encode())
+        if "-march=native" in flags:
+            key.update(_cpu().encode())
+        name = fun.name()
+        lib = cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
+        if lib.exists():
+            stats.update(cached=True, compiled=True, library=str(lib), flags=" ".join(flags))
+            return ca.external(name, str(lib), options)
     lib.parent.mkdir(parents=True, exist_ok=True)
     _say(f"compile-{lib.name}", f"compiling {name} to C once (cached in {lib.parent}).")
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / f"{name}.c"
-        gen = ca.CodeGenerator(src.name, {"with_header": False})
-        gen.add(fun)
-        for f in companions:
-            gen.add(f)
-        gen.generate(tmp + os.sep)
+        with _CASADI:
+            gen = ca.CodeGenerator(src.name, {"with_header": False})
+            gen.add(fun)
+            for f in companions:
+                gen.add(f)
+            gen.generate(tmp + os.sep)
         out = Path(tmp) / "lib.so"
         try:
             subprocess.run([cc, *flags, str(src), "-o", str(out)], check=True,
                            capture_output=True, text=True)
         except (subprocess.CalledProcessError, OSError) as exc:
-            if quiet:  # e.g. a compiler without -march=native: the caller tries FLAGS
+            if quiet:  # e.g. a compiler without -march=native: the caller tries others
                 return None
             detail = getattr(exc, "stderr", "") or str(exc)
             _say("ccfail", f"compiling {name} failed ({detail.strip()[:200]}); running on "
                            "CasADi's virtual machine.")
             return None
-        tmp_lib = lib.with_suffix(f".{os.getpid()}.tmp")
+        tmp_lib = lib.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
         shutil.copyfile(out, tmp_lib)
         os.replace(tmp_lib, lib)
     stats.update(compile_s=time.perf_counter() - start, compiled=True, library=str(lib),
                  flags=" ".join(flags))
-    return ca.external(name, str(lib), options)
+    with _CASADI:
+        return ca.external(name, str(lib), options)

@@ -39,12 +39,13 @@ and one LDL^T solve; its stiff Newton matrix likewise (the groups' M, one LDL^T
 factorisation, the forces' rates and their solves in column blocks). gcc compiles each
 piece as its own C function, and its time grows steeply with one function's size (its
 register allocator on one basic block): the (8,8) modes' ODE compiled in 117 s as one
-function at ``-O1`` and in 16 s as pieces at ``-O3 -march=native``
+function at ``-O1`` (the plain flags then) and in 16 s as pieces at ``-O3 -march=native``
 (:data:`flexarm.codegen.FAST_LIMIT` applies to the largest piece), and its right-hand side
 costs 35 us instead of 62 us; the paper's arm's costs the same (7.6-8.3 us against 7.9 us)
 and compiles in 2.6 s instead of 7.4 s. The forces and the solve are one piece each, and
 the solve grows as n^3: from about 48 coordinates it exceeds FAST_LIMIT and the whole
-library compiles at ``-O1``. Without a compiler the ODE is the one SX Function (faster on
+library compiles with the plain flags (:data:`flexarm.codegen.FLAGS`, ``-Og``), as does an
+ODE with its exact Jacobian (177k instructions on the paper's arm). Without a compiler the ODE is the one SX Function (faster on
 CasADi's VM). The compiled ODE equals ``parametric["ode"]`` to rounding.
 
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
@@ -52,6 +53,8 @@ mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and 
 damping, inputs) exact and the velocity terms left out, costs 20 us instead of 300 us, and
 the modes that make the problem stiff are in it.
 """
+
+from concurrent.futures import ThreadPoolExecutor
 
 import casadi as ca
 
@@ -251,9 +254,9 @@ class Equations:
         stats = {}
         options = ({"enable_fd": True, "fd_method": "forward"} if jacobian == "differences"
                    else {"is_diff_in": diff_in})
-        # the ODE is the integrators' hot loop: compiled for this CPU when its pieces are small
+        # the ODE is the integrators' hot loop: -O3 with FMA when its pieces are small
         # (codegen.FAST_FLAGS); the implicit residual also serves the NLPs, whose IPOPT
-        # outcomes move with rounding, so it keeps the portable flags
+        # outcomes move with rounding, so it keeps the plain flags (the VM's values)
         out = compile_function(fun, companions, options, stats, fast=kind == "ode")
         stats["jacobian"] = jacobian if stats.get("compiled") else "exact"
         self._stats[(kind, jacobian)] = stats
@@ -570,4 +573,7 @@ class Equations:
                            [ca.tril2symm(ca.tril(H))], ["z", "mu", "p"], ["H"], {"cse": True})
         if not compiled:
             return jac, hess
-        return compile_function(jac), compile_function(hess)
+        # two compilers at once (each about a minute on the spherical arm): gcc runs outside
+        # the interpreter, so threads suffice
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            return tuple(pool.map(compile_function, (jac, hess)))

@@ -1289,7 +1289,7 @@ _MUMPS_PIVTOL = 1e-4
 #: own solution, then does not converge (500 iterations).
 WARM_START_OPTIONS = {"ipopt.mu_init": 1e-6, "ipopt.warm_start_init_point": "yes"}
 
-# Compiling the per-point derivatives of the spherical arm takes about 2 min once (then cached)
+# Compiling the per-point derivatives of the spherical arm takes about 55 s once (then cached)
 # and makes them about 2x faster than CasADi's VM: worth it from about 100 collocation points.
 COMPILE_FROM_POINTS = 100
 

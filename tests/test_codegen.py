@@ -47,9 +47,9 @@ def test_a_small_hot_function_is_built_for_this_cpu_and_gives_the_same_numbers(c
         assert np.allclose(np.array(f(x)).ravel(), ref, rtol=1e-14, atol=0)
 
 
-def test_a_large_function_keeps_the_portable_flags(cache, monkeypatch):
+def test_a_large_function_gets_the_plain_flags(cache, monkeypatch):
     """Above FAST_LIMIT instructions gcc -O3's time grows steeply (the (8,8) ODE as one
-    function: 828 s against 117 s at -O1), so fast=True falls back to FLAGS."""
+    function: 828 s), so fast=True falls back to FLAGS."""
     fun = _fun("large")
     monkeypatch.setattr(codegen, "FAST_LIMIT", fun.n_instructions() - 1)
     stats = {}
@@ -114,17 +114,76 @@ def test_a_compiler_that_refuses_lto_still_gets_the_cpu_flags(cache, tmp_path, m
     assert "-march=native" in stats["flags"] and out.is_a("External")
 
 
+@pytest.mark.parametrize("fast", [True, False])
 def test_a_compiler_that_refuses_the_cpu_flags_gets_the_portable_ones(cache, tmp_path,
-                                                                        monkeypatch):
+                                                                        monkeypatch, fast):
     """A C compiler without -march=native (a wrapper that refuses it here): the Function is
-    still compiled, with FLAGS, and nothing is said about a failure."""
+    still compiled, hot or not, with PORTABLE_FLAGS, and nothing is said about a failure."""
     gcc = _refusing(tmp_path, monkeypatch, '[ "$a" = "-march=native" ]')
     stats = {}
     fun = _fun("refused")
-    out = codegen.compile_function(fun, stats=stats, fast=True)
+    out = codegen.compile_function(fun, stats=stats, fast=fast)
     if gcc is None:  # no compiler behind the wrapper: the VM, as without one
         assert out is fun and not stats["compiled"]
         return
-    assert stats["compiled"] and stats["flags"] == " ".join(codegen.FLAGS)
+    assert stats["compiled"] and stats["flags"] == " ".join(codegen.PORTABLE_FLAGS)
     assert out.is_a("External")
     assert os.path.exists(stats["library"])
+
+
+def _fma_candidates(name):
+    """Sums of products (what floating-point contraction fuses into FMAs) whose rounding
+    shows: a*b + c with a*b and c of opposite signs and close magnitudes."""
+    x = ca.SX.sym("x", 3)
+    out = [x[0] * x[1] + x[2], x[0] * x[0] - x[1] * x[1], ca.dot(x, x) - 3 * x[0] * x[2]]
+    return ca.Function(name, [x], [ca.vertcat(*out)])
+
+
+def _cpu_has_fma():
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return " fma " in fh.read()
+    except OSError:
+        return False
+
+
+def test_the_plain_flags_give_the_virtual_machines_values_to_the_bit(cache, monkeypatch):
+    """FLAGS compile for this CPU without contraction (-ffp-contract=off), so every value
+    equals CasADi's VM's to the bit (the NLPs' IPOPT paths move with rounding, and they use
+    compiled or VM derivatives by problem size). Oracle: the VM on 2000 random points where
+    a fused multiply-add rounds differently; the same Function built with contraction on
+    (-O2 -march=native -ffp-contract=fast) must differ from the VM somewhere on a CPU with
+    FMA, which shows that the check can fail."""
+    fun = _fma_candidates("contract_off")
+    stats = {}
+    out = codegen.compile_function(fun, stats=stats)
+    rng = np.random.default_rng(7)
+    X = rng.uniform(-1, 1, (3, 2000))
+    X[2] = -X[0] * X[1] * (1 + 1e-9 * rng.standard_normal(2000))  # a*b + c near cancellation
+    ref = np.array(fun.map(2000)(X))
+    if not HAVE_CC:
+        assert out is fun and not stats["compiled"]
+        return
+    assert stats["flags"] == " ".join(codegen.FLAGS) and "-ffp-contract=off" in stats["flags"]
+    assert np.array_equal(np.array(out.map(2000)(X)), ref)
+    if _cpu_has_fma():
+        monkeypatch.setattr(codegen, "FLAGS", ["-O2", "-march=native", "-ffp-contract=fast",
+                                               "-fPIC", "-shared"])
+        fused = codegen.compile_function(_fma_candidates("contract_on"), stats={})
+        assert not np.array_equal(np.array(fused.map(2000)(X)), ref)
+
+
+def test_two_threads_compile_at_once_and_get_their_own_libraries(cache):
+    """The per-point derivatives compile in two threads (flexarm.equations): CasADi is called
+    under one lock, the compilers run side by side, and each thread loads its own library
+    with its own values."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    funs = [_big(f"thread_{k}", 4 + k) for k in range(2)]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        outs = list(pool.map(codegen.compile_function, funs))
+    v = np.array([0.3, -1.2, 2.5])
+    for fun, out in zip(funs, outs):
+        assert out.is_a("External") == HAVE_CC
+        assert np.array_equal(np.array(out(v)), np.array(fun(v)))
+    assert not np.array_equal(np.array(outs[0](v)), np.array(outs[1](v)))
