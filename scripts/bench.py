@@ -8,7 +8,8 @@ Rows:
 - model: building the spherical arm (energies, Lagrange, Functions); the one-time C
   compilation of its ODE (cold, in a fresh cache); evaluating M, the explicit right-hand side
   and its Jacobians (exact, and forward differences of the compiled code), each per
-  evaluation amortised over a mapped Function of 1,000 states.
+  evaluation amortised over a mapped Function of 1,000 states; with --compile-jacobian also
+  the cold compilations of the exact Jacobian and of the optimisation's per-point derivatives.
 - modes: the same for (bending, torsion) modes (2,2), (4,4), (8,8) of link 3, with the cold
   compilation a first simulation pays (the ODE with its stiff Newton matrix), the PTP's
   wall time and the growth exponents in the number of coordinates.
@@ -22,7 +23,8 @@ Rows:
   IPOPT's solve time and iterations, the time per derivative evaluation (point-by-point vs
   CasADi's own AD of the NLP), and the replay's residual vibration against the LQI step.
   One run by default (``--repeat-optimize``); the compiled per-point derivatives are cached
-  (their one-time compilation, about 2 min, is not in the solve time).
+  (their one-time compilation, about 55 s, is not in the solve time; ``--compile-jacobian``
+  times it cold in the model rows).
 """
 
 import argparse
@@ -153,6 +155,10 @@ def bench_model(repeat, compile_jacobian):
         exact, t_ex = _cold(lambda: load_model("spherical_rrp").equations.ode(jacobian="exact"))
         row("one-time C compilation of the RHS with its exact Jacobian", t_ex, "s",
             key="compile_ode_exact")
+        _, t_pd = _cold(lambda: load_model("spherical_rrp").equations.point_derivatives(True))
+        row("one-time C compilation of the per-point derivatives (optimisation)", t_pd, "s",
+            "built, generated and compiled (the two libraries at once)",
+            key="compile_point_derivatives")
     exact = eq.ode(jacobian="exact")  # from the warm cache
     if exact.is_a("External"):
         raw = exact.jacobian()
@@ -385,8 +391,9 @@ def main(argv=None):
                              "continuation, closed-loop robust 2 and 5 payloads, minimum "
                              "time): about 15 min")
     parser.add_argument("--compile-jacobian", action="store_true",
-                        help="also time the cold compilation of the exact Jacobian, and the "
-                             "exact Jacobian of every mode count (minutes)")
+                        help="also time the cold compilations of the exact Jacobian and of "
+                             "the per-point derivatives, and the exact Jacobian of every "
+                             "mode count (minutes)")
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object of all rows (names with units) instead")
     args = parser.parse_args(argv)
