@@ -6,17 +6,19 @@ flexarm says so once. A compiled library is cached under ``FLEXARM_CACHE`` (defa
 ``~/.cache/flexarm``), keyed by the Function's serialised form, the compiler flags and the
 CasADi version, so the compilation is paid once per model and machine.
 
-Every Function compiles at ``-Og -march=native -ffp-contract=off`` (:data:`FLAGS`): gcc's
-``-Og`` pipeline skips the passes whose time explodes on straight-line code of hundreds of
-thousands of instructions, and for this CPU (more registers, its library keyed by the CPU)
-its register allocator has less to do. Measured on the spherical arm against the former
-``-O1``: the per-point Hessian (439k instructions) 97 -> 42 s to compile, 552 -> 511 us per
-evaluation; the per-point Jacobian 23 -> 11 s; the ODE's exact Jacobian 174 -> 75 us and its
-library 123 -> 12 s. Without floating-point contraction (FMA) and, as always without
+Every Function compiles at ``-Og -march=native -ffp-contract=off`` (:data:`FLAGS`). On
+straight-line code of hundreds of thousands of instructions gcc spends most of its time in
+register allocation, and ``-Og`` for this CPU (more registers; its library keyed by the CPU)
+measured faster to compile and as fast or faster to run than the former ``-O1``. On the
+spherical arm: the per-point Hessian (439k instructions) 97 -> 42 s to compile, 552 -> 511 us
+per evaluation; the per-point Jacobian 23 -> 11 s; the ODE's exact Jacobian 174 -> 75 us,
+its library 123 -> 12 s. The allocation's cost still depends on the code's shape:
+``planar_rp``'s per-point Jacobian (82k instructions) takes 75 s against 50 s at ``-O1``,
+its Hessian 14 against 30 s. Without floating-point contraction (FMA) and, as always without
 ``-ffast-math``, without reassociation, the values are CasADi's virtual machine's to the bit
-(measured on all three), so the optimisation problems, whose IPOPT paths move with
-rounding, see the same numbers compiled or not. A compiler that refuses ``-march=native``
-gets :data:`PORTABLE_FLAGS`.
+(measured on these and on the per-point derivatives of three more bundled models), so the
+optimisation problems, whose IPOPT paths move with rounding, see the same numbers compiled
+or not. A compiler that refuses ``-march=native`` gets :data:`PORTABLE_FLAGS`.
 
 A hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles at
 ``-O3 -march=native`` with contraction (FMA) and vector instructions (:data:`FAST_FLAGS`);
