@@ -6,19 +6,26 @@ flexarm says so once. A compiled library is cached under ``FLEXARM_CACHE`` (defa
 ``~/.cache/flexarm``), keyed by the Function's serialised form, the compiler flags and the
 CasADi version, so the compilation is paid once per model and machine.
 
-Every Function compiles at ``-Og -march=native -ffp-contract=off`` (:data:`FLAGS`). On
-straight-line code of hundreds of thousands of instructions gcc spends most of its time in
-register allocation, and ``-Og`` for this CPU (more registers; its library keyed by the CPU)
-measured faster to compile and as fast or faster to run than the former ``-O1``. On the
-spherical arm: the per-point Hessian (439k instructions) 97 -> 42 s to compile, 552 -> 511 us
-per evaluation; the per-point Jacobian 23 -> 11 s; the ODE's exact Jacobian 174 -> 75 us,
-its library 123 -> 12 s. The allocation's cost still depends on the code's shape:
+Every Function but the hot ones (below) compiles at ``-Og -march=native -ffp-contract=off``
+(:data:`FLAGS`). On straight-line code of hundreds of thousands of instructions gcc spends
+most of its time in register allocation, and ``-Og`` for this CPU (more registers; its
+library keyed by the CPU) measured faster to compile on three of four bundled models and as
+fast or faster to run than the former ``-O1``. On the spherical arm: the per-point Hessian
+(439k instructions) 97 -> 42 s to compile, 552 -> 511 us per evaluation; the per-point
+Jacobian 23 -> 11 s; the ODE's exact Jacobian 180 -> 84 us (``scripts/bench.py``), its
+library 123 -> 12 s. The allocation's cost still depends on the code's shape:
 ``planar_rp``'s per-point Jacobian (82k instructions) takes 75 s against 50 s at ``-O1``,
 its Hessian 14 against 30 s. Without floating-point contraction (FMA) and, as always without
 ``-ffast-math``, without reassociation, the values are CasADi's virtual machine's to the bit
 (measured on these and on the per-point derivatives of three more bundled models), so the
 optimisation problems, whose IPOPT paths move with rounding, see the same numbers compiled
 or not. A compiler that refuses ``-march=native`` gets :data:`PORTABLE_FLAGS`.
+
+Which flags a compiler accepts is asked once per process with a trivial library, and only
+when nothing is cached, so no build runs with flags bound to fail. A build that fails with
+accepted flags falls back to the next accepted ones and, when all fail, is said once; a
+compiler ended by a signal is not run again (one ended by a Ctrl-C raises
+KeyboardInterrupt).
 
 A hot Function (the integrators' right-hand side, asked with ``fast=True``) compiles at
 ``-O3 -march=native`` with contraction (FMA) and vector instructions (:data:`FAST_FLAGS`);
@@ -36,6 +43,7 @@ import hashlib
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -126,8 +134,10 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
     fast : bool
         A hot Function: :data:`FAST_FLAGS` when none of the SX Functions in the library has
         more than :data:`FAST_LIMIT` instructions (:func:`largest_piece`), without
-        ``-flto=auto`` if the compiler refuses it; :data:`FLAGS` otherwise. Any Function
-        gets :data:`PORTABLE_FLAGS` if the compiler refuses ``-march=native``.
+        ``-flto=auto`` if the compiler refuses it or the build with it fails; :data:`FLAGS`
+        otherwise. Any Function gets :data:`PORTABLE_FLAGS` if the compiler refuses
+        ``-march=native``. A library cached with the preferred flags is loaded without
+        running the compiler.
 
     Returns
     -------
@@ -142,34 +152,91 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False):
         _say("nocc", "no C compiler found (or FLEXARM_CODEGEN=0): running on CasADi's virtual "
                      "machine, slower but the same numbers.")
         return fun
-    tries = [FLAGS]
-    if fast and largest_piece((fun, *companions)) <= FAST_LIMIT:
-        # a compiler that refuses link-time optimisation still gets -O3 for this CPU
-        tries = [FAST_FLAGS, [f for f in FAST_FLAGS if not f.startswith("-flto")]] + tries
-    for flags in tries:
-        out = _compile(fun, companions, options, stats, cc, flags, quiet=True)
-        if out is not None:
-            return out
-    out = _compile(fun, companions, options, stats, cc, PORTABLE_FLAGS, quiet=False)
-    return fun if out is None else out
-
-
-def _compile(fun, companions, options, stats, cc, flags, quiet):
-    """The loaded library of ``fun`` built with ``flags`` (from the cache when there), or
-    None when the compiler failed (said once unless ``quiet``). Safe to call from several
-    threads: CasADi is called under :data:`_CASADI`, the compiler outside it."""
     with _CASADI:
-        key = hashlib.sha256()
-        for f in (fun, *companions):
-            key.update(f.serialize().encode())
-        key.update(repr((_SCHEME, flags, ca.__version__, cc)).encode())
-        if "-march=native" in flags:
-            key.update(_cpu().encode())
+        tries = [FLAGS, PORTABLE_FLAGS]
+        if fast and largest_piece((fun, *companions)) <= FAST_LIMIT:
+            # a compiler that refuses link-time optimisation still gets -O3 for this CPU
+            tries = [FAST_FLAGS, [f for f in FAST_FLAGS if not f.startswith("-flto")]] + tries
         name = fun.name()
-        lib = cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
+        functions = hashlib.sha256()  # serialised once: a per-point Hessian takes seconds
+        for f in (fun, *companions):
+            functions.update(f.serialize().encode())
+        libraries = [(flags, _library(name, functions, flags, cc)) for flags in tries]
+        if libraries[0][1].exists():  # built before with the preferred flags: no compiler
+            return _load(name, *libraries[0], options, stats)
+    # the flags this compiler accepts, in order (the last, portable, ones only if it refuses
+    # -march=native): a library built with them before, else a build with the first, and
+    # when that fails, with the next
+    accepted = [(flags, lib) for flags, lib in libraries[:-1] if _accepts(cc, flags)]
+    accepted = accepted or libraries[-1:]
+    for flags, lib in accepted:
         if lib.exists():
-            stats.update(cached=True, compiled=True, library=str(lib), flags=" ".join(flags))
-            return ca.external(name, str(lib), options)
+            with _CASADI:
+                return _load(name, flags, lib, options, stats)
+    failure = None
+    for flags, lib in accepted:
+        try:
+            return _compile(name, fun, companions, options, stats, cc, flags, lib)
+        except _CompilerFailed as exc:
+            failure = exc
+            if exc.killed:
+                break
+    _say(f"ccfail-{name}", f"compiling {name} failed ({failure}); running on CasADi's "
+                           "virtual machine.")
+    return fun
+
+
+class _CompilerFailed(Exception):
+    """The compiler's error output; ``killed`` when a signal ended it (no retry)."""
+
+    def __init__(self, detail, killed=False):
+        super().__init__(detail)
+        self.killed = killed
+
+
+def _load(name, flags, lib, options, stats):
+    """The cached library ``lib`` loaded (call under :data:`_CASADI`)."""
+    stats.update(cached=True, compiled=True, library=str(lib), flags=" ".join(flags))
+    return ca.external(name, str(lib), options)
+
+
+def _library(name, functions, flags, cc):
+    """The cache path of a library of the serialised ``functions`` (a sha256 object) built
+    with ``flags`` by ``cc``."""
+    key = functions.copy()
+    key.update(repr((_SCHEME, flags, ca.__version__, cc)).encode())
+    if "-march=native" in flags:
+        key.update(_cpu().encode())
+    return cache_dir() / f"{name}-{key.hexdigest()[:20]}.so"
+
+
+_ACCEPTED = {}  # (compiler, flags) -> whether it builds a trivial library with them
+
+
+def _accepts(cc, flags):
+    """Whether ``cc`` accepts ``flags`` (a trivial shared library, asked once per process)."""
+    key = (cc, tuple(flags))
+    if key not in _ACCEPTED:
+        with tempfile.TemporaryDirectory() as tmp:
+            src = Path(tmp) / "probe.c"
+            src.write_text("double flexarm_probe(double x) { return 2 * x + 1; }\n")
+            try:
+                done = subprocess.run([cc, *flags, str(src), "-o", str(Path(tmp) / "probe.so")],
+                                      capture_output=True)
+            except OSError:
+                _ACCEPTED[key] = False
+            else:
+                if done.returncode == -signal.SIGINT:  # a Ctrl-C, not a refusal
+                    raise KeyboardInterrupt
+                _ACCEPTED[key] = done.returncode == 0
+    return _ACCEPTED[key]
+
+
+def _compile(name, fun, companions, options, stats, cc, flags, lib):
+    """The library ``lib`` of ``fun`` (named ``name``) built with ``flags`` and loaded; raises
+    :class:`_CompilerFailed` when the compiler fails, KeyboardInterrupt when a Ctrl-C ended
+    it. Safe to call from several threads: CasADi is called under :data:`_CASADI`, the
+    compiler outside it."""
     lib.parent.mkdir(parents=True, exist_ok=True)
     _say(f"compile-{lib.name}", f"compiling {name} to C once (cached in {lib.parent}).")
     start = time.perf_counter()
@@ -181,17 +248,18 @@ def _compile(fun, companions, options, stats, cc, flags, quiet):
             for f in companions:
                 gen.add(f)
             gen.generate(tmp + os.sep)
+            del gen
         out = Path(tmp) / "lib.so"
         try:
             subprocess.run([cc, *flags, str(src), "-o", str(out)], check=True,
                            capture_output=True, text=True)
-        except (subprocess.CalledProcessError, OSError) as exc:
-            if quiet:  # e.g. a compiler without -march=native: the caller tries others
-                return None
-            detail = getattr(exc, "stderr", "") or str(exc)
-            _say("ccfail", f"compiling {name} failed ({detail.strip()[:200]}); running on "
-                           "CasADi's virtual machine.")
-            return None
+        except subprocess.CalledProcessError as exc:
+            if exc.returncode == -signal.SIGINT:  # a Ctrl-C reached the compiler too
+                raise KeyboardInterrupt from None
+            detail = (exc.stderr or "").strip()[:200] or f"exit status {exc.returncode}"
+            raise _CompilerFailed(detail, killed=exc.returncode < 0) from None
+        except OSError as exc:
+            raise _CompilerFailed(str(exc)) from None
         tmp_lib = lib.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
         shutil.copyfile(out, tmp_lib)
         os.replace(tmp_lib, lib)

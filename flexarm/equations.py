@@ -45,8 +45,9 @@ costs 35 us instead of 62 us; the paper's arm's costs the same (7.6-8.3 us again
 and compiles in 2.6 s instead of 7.4 s. The forces and the solve are one piece each, and
 the solve grows as n^3: from about 48 coordinates it exceeds FAST_LIMIT and the whole
 library compiles with the plain flags (:data:`flexarm.codegen.FLAGS`, ``-Og``), as does an
-ODE with its exact Jacobian (177k instructions on the paper's arm). Without a compiler the ODE is the one SX Function (faster on
-CasADi's VM). The compiled ODE equals ``parametric["ode"]`` to rounding.
+ODE with its exact Jacobian (177k instructions on the paper's arm). Without a compiler the
+ODE is the one SX Function (faster on CasADi's VM). The compiled ODE equals
+``parametric["ode"]`` to rounding.
 
 The integrators' Newton matrix need not be that derivative: its stiff part, with the
 mass matrix, the stiffness dV/dq and the rates of the applied forces (joint and structural

@@ -29,7 +29,7 @@ def cache(tmp_path, monkeypatch):
 
 
 def test_a_small_hot_function_is_built_for_this_cpu_and_gives_the_same_numbers(cache):
-    """fast=True below FAST_LIMIT: FAST_FLAGS, another library than the portable build, and
+    """fast=True below FAST_LIMIT: FAST_FLAGS, another library than the plain build, and
     the same values to rounding (FMA contraction changes the last bits only: 1e-14)."""
     fun = _fun()
     fast_stats, plain_stats = {}, {}
@@ -102,7 +102,8 @@ def _refusing(tmp_path, monkeypatch, test):
 
 def test_a_compiler_that_refuses_lto_still_gets_the_cpu_flags(cache, tmp_path, monkeypatch):
     """-flto=auto refused (a compiler without the LTO plugin): -O3 -march=native without it,
-    not the portable -O1 (the paper's RHS 8.5 against 9.6 us, measured in review)."""
+    not the plain flags (the paper's RHS 8.5 against 9.6 us at the -O1 of then, measured in
+    review)."""
     gcc = _refusing(tmp_path, monkeypatch, '[ "${a#-flto}" != "$a" ]')
     stats = {}
     fun = _fun("no_lto")
@@ -116,12 +117,16 @@ def test_a_compiler_that_refuses_lto_still_gets_the_cpu_flags(cache, tmp_path, m
 
 @pytest.mark.parametrize("fast", [True, False])
 def test_a_compiler_that_refuses_the_cpu_flags_gets_the_portable_ones(cache, tmp_path,
-                                                                        monkeypatch, fast):
+                                                                        monkeypatch, capsys,
+                                                                        fast):
     """A C compiler without -march=native (a wrapper that refuses it here): the Function is
-    still compiled, hot or not, with PORTABLE_FLAGS, and nothing is said about a failure."""
+    still compiled, hot or not, with PORTABLE_FLAGS, nothing is said about a failure, and a
+    second call loads the library without the compiler (the refused flags are not tried on
+    the real source: a per-point Hessian takes seconds to generate)."""
     gcc = _refusing(tmp_path, monkeypatch, '[ "$a" = "-march=native" ]')
+    monkeypatch.setattr(codegen, "_ACCEPTED", {})
     stats = {}
-    fun = _fun("refused")
+    fun = _fun(f"refused_{fast}")
     out = codegen.compile_function(fun, stats=stats, fast=fast)
     if gcc is None:  # no compiler behind the wrapper: the VM, as without one
         assert out is fun and not stats["compiled"]
@@ -129,6 +134,12 @@ def test_a_compiler_that_refuses_the_cpu_flags_gets_the_portable_ones(cache, tmp
     assert stats["compiled"] and stats["flags"] == " ".join(codegen.PORTABLE_FLAGS)
     assert out.is_a("External")
     assert os.path.exists(stats["library"])
+    assert "failed" not in capsys.readouterr().err
+    (tmp_path / "cc").write_text("#!/bin/sh\nexit 1\n")  # any call to it would now fail
+    monkeypatch.setattr(codegen, "_ACCEPTED", {})
+    again = {}
+    codegen.compile_function(fun, stats=again, fast=fast)
+    assert again["cached"] and again["library"] == stats["library"]
 
 
 def _fma_candidates(name):
@@ -151,9 +162,10 @@ def test_the_plain_flags_give_the_virtual_machines_values_to_the_bit(cache, monk
     """FLAGS compile for this CPU without contraction (-ffp-contract=off), so every value
     equals CasADi's VM's to the bit (the NLPs' IPOPT paths move with rounding, and they use
     compiled or VM derivatives by problem size). Oracle: the VM on 2000 random points where
-    a fused multiply-add rounds differently; the same Function built with contraction on
-    (-O2 -march=native -ffp-contract=fast) must differ from the VM somewhere on a CPU with
-    FMA, which shows that the check can fail."""
+    a fused multiply-add rounds differently. gcc 12 fuses only from -O2 on, so at -Og the
+    flag is a guard: on a CPU with FMA the same Function at -O2 -march=native must equal
+    the VM with -ffp-contract=off and differ from it with =fast, which shows both that the
+    check can fail and that the flag prevents it."""
     fun = _fma_candidates("contract_off")
     stats = {}
     out = codegen.compile_function(fun, stats=stats)
@@ -166,11 +178,13 @@ def test_the_plain_flags_give_the_virtual_machines_values_to_the_bit(cache, monk
         return
     assert stats["flags"] == " ".join(codegen.FLAGS) and "-ffp-contract=off" in stats["flags"]
     assert np.array_equal(np.array(out.map(2000)(X)), ref)
-    if _cpu_has_fma():
-        monkeypatch.setattr(codegen, "FLAGS", ["-O2", "-march=native", "-ffp-contract=fast",
-                                               "-fPIC", "-shared"])
-        fused = codegen.compile_function(_fma_candidates("contract_on"), stats={})
-        assert not np.array_equal(np.array(fused.map(2000)(X)), ref)
+    if _cpu_has_fma():  # gcc 12 fuses from -O2 on: there the flag decides
+        for contract, same in (("off", True), ("fast", False)):
+            monkeypatch.setattr(codegen, "FLAGS", ["-O2", "-march=native",
+                                                   f"-ffp-contract={contract}", "-fPIC",
+                                                   "-shared"])
+            built = codegen.compile_function(_fma_candidates(f"contract_{contract}"), stats={})
+            assert np.array_equal(np.array(built.map(2000)(X)), ref) == same
 
 
 def test_two_threads_compile_at_once_and_get_their_own_libraries(cache):
@@ -187,3 +201,87 @@ def test_two_threads_compile_at_once_and_get_their_own_libraries(cache):
         assert out.is_a("External") == HAVE_CC
         assert np.array_equal(np.array(out(v)), np.array(fun(v)))
     assert not np.array_equal(np.array(outs[0](v)), np.array(outs[1](v)))
+
+
+def _logging_compiler(tmp_path, monkeypatch, body):
+    """A CC wrapper that logs each real build (not the flag probes) to ``calls.log``, then
+    runs the shell ``body``; probes go to gcc."""
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    log = tmp_path / "calls.log"
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\ncase "$*" in *probe.c*) exec {gcc or "false"} "$@";; esac\n'
+                       f'echo build >> "{log}"\n{body}\n')
+    wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("CC", str(wrapper))
+    monkeypatch.setattr(codegen, "_ACCEPTED", {})
+    return gcc, log
+
+
+def test_a_compiler_killed_by_a_signal_is_not_run_again(cache, tmp_path, monkeypatch, capsys):
+    """A compiler that a signal ended (here SIGTERM; the operating system's out-of-memory
+    kill is SIGKILL) is not retried with other flags: one build, then the VM, said once."""
+    gcc, log = _logging_compiler(tmp_path, monkeypatch, "kill -TERM $$")
+    monkeypatch.setattr(codegen, "_warned", set())
+    fun = _fun("killed")
+    stats = {}
+    out = codegen.compile_function(fun, stats=stats, fast=True)
+    if gcc is None:
+        return
+    assert out is fun and not stats["compiled"]
+    assert log.read_text().split() == ["build"]
+    assert "compiling killed failed" in capsys.readouterr().err
+
+
+def test_ctrl_c_during_a_compile_in_two_threads_stops_at_once(tmp_path):
+    """Ctrl-C while the per-point derivatives compile in two threads (a terminal's SIGINT
+    reaches the process group, the compilers too): KeyboardInterrupt at once (5.3 s later
+    with the quiet retries of before, measured),
+    and no compiler started again with other flags (before, each thread fell back to the
+    portable flags and the interrupt waited for those builds). The compilers sleep 5 s."""
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+    import time
+
+    gcc = shutil.which("gcc") or shutil.which("cc")
+    log = tmp_path / "calls.log"
+    wrapper = tmp_path / "cc"
+    wrapper.write_text(f'#!/bin/sh\ncase "$*" in *probe.c*) exec {gcc or "false"} "$@";; esac\n'
+                       f'echo build >> "{log}"\nexec sleep 5\n')
+    wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
+    script = textwrap.dedent("""
+        import sys
+        from concurrent.futures import ThreadPoolExecutor
+        import casadi as ca
+        from flexarm import codegen
+        x = ca.SX.sym("x", 2)
+        funs = [ca.Function(f"ctrl_c_{k}", [x], [ca.sin(k * x)]) for k in (1, 2)]
+        print("ready", flush=True)
+        try:
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                list(pool.map(codegen.compile_function, funs))
+        except KeyboardInterrupt:
+            print("interrupted", flush=True)
+            sys.exit(130)
+    """)
+    env = dict(os.environ, CC=str(wrapper), FLEXARM_CACHE=str(tmp_path / "cache"))
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    assert proc.stdout.readline().strip() == "ready"
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and (not log.exists() or
+                                           len(log.read_text().split()) < 2):
+        time.sleep(0.05)
+    if gcc is None:
+        proc.kill()
+        return
+    assert log.read_text().split() == ["build", "build"]  # both compilers are running
+    os.killpg(proc.pid, signal.SIGINT)
+    sent = time.monotonic()
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130 and "interrupted" in out, err
+    # the retried builds would take 5 s more; 2.5 s leaves room for a loaded CI machine
+    assert time.monotonic() - sent < 2.5
+    assert log.read_text().split() == ["build", "build"]
