@@ -203,24 +203,24 @@ def test_two_threads_compile_at_once_and_get_their_own_libraries(cache):
     assert not np.array_equal(np.array(outs[0](v)), np.array(outs[1](v)))
 
 
-def _logging_compiler(tmp_path, monkeypatch, body):
-    """A CC wrapper that logs each real build (not the flag probes) to ``calls.log``, then
-    runs the shell ``body``; probes go to gcc."""
+def _logging_compiler(tmp_path, body):
+    """A CC wrapper ``tmp_path/cc`` that logs each real build (not the flag probes, which go
+    to gcc) to ``calls.log``, then runs the shell ``body``: (gcc or None, log, wrapper)."""
     gcc = shutil.which("gcc") or shutil.which("cc")
     log = tmp_path / "calls.log"
     wrapper = tmp_path / "cc"
     wrapper.write_text(f'#!/bin/sh\ncase "$*" in *probe.c*) exec {gcc or "false"} "$@";; esac\n'
                        f'echo build >> "{log}"\n{body}\n')
     wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
-    monkeypatch.setenv("CC", str(wrapper))
-    monkeypatch.setattr(codegen, "_ACCEPTED", {})
-    return gcc, log
+    return gcc, log, wrapper
 
 
 def test_a_compiler_killed_by_a_signal_is_not_run_again(cache, tmp_path, monkeypatch, capsys):
     """A compiler that a signal ended (here SIGTERM; the operating system's out-of-memory
     kill is SIGKILL) is not retried with other flags: one build, then the VM, said once."""
-    gcc, log = _logging_compiler(tmp_path, monkeypatch, "kill -TERM $$")
+    gcc, log, wrapper = _logging_compiler(tmp_path, "kill -TERM $$")
+    monkeypatch.setenv("CC", str(wrapper))
+    monkeypatch.setattr(codegen, "_ACCEPTED", {})
     monkeypatch.setattr(codegen, "_warned", set())
     fun = _fun("killed")
     stats = {}
@@ -244,12 +244,7 @@ def test_ctrl_c_during_a_compile_in_two_threads_stops_at_once(tmp_path):
     import textwrap
     import time
 
-    gcc = shutil.which("gcc") or shutil.which("cc")
-    log = tmp_path / "calls.log"
-    wrapper = tmp_path / "cc"
-    wrapper.write_text(f'#!/bin/sh\ncase "$*" in *probe.c*) exec {gcc or "false"} "$@";; esac\n'
-                       f'echo build >> "{log}"\nexec sleep 5\n')
-    wrapper.chmod(wrapper.stat().st_mode | stat.S_IEXEC)
+    gcc, log, wrapper = _logging_compiler(tmp_path, "exec sleep 5")
     script = textwrap.dedent("""
         import sys
         from concurrent.futures import ThreadPoolExecutor
