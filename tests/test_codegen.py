@@ -280,3 +280,28 @@ def test_ctrl_c_during_a_compile_in_two_threads_stops_at_once(tmp_path):
     # the retried builds would take 5 s more; 2.5 s leaves room for a loaded CI machine
     assert time.monotonic() - sent < 2.5
     assert log.read_text().split() == ["build", "build"]
+
+
+def test_a_build_that_fails_at_link_time_optimisation_falls_back_without_it(cache, tmp_path,
+                                                                             monkeypatch,
+                                                                             capsys):
+    """The probe accepts -flto=auto but the real build with it fails (an LTO plugin that
+    breaks on a large library, or a link step without make's jobserver): the library is built
+    once more, with FAST_FLAGS less -flto (still -O3 for this CPU), and no failure is said."""
+    gcc, log, wrapper = _logging_compiler(
+        tmp_path, 'for a in "$@"; do case "$a" in -flto*) echo "lto1: fatal" >&2; exit 1;; '
+                  f'esac; done\nexec {shutil.which("gcc") or "false"} "$@"')
+    monkeypatch.setenv("CC", str(wrapper))
+    monkeypatch.setattr(codegen, "_ACCEPTED", {})
+    monkeypatch.setattr(codegen, "_warned", set())
+    fun = _fun("lto_fails")
+    stats = {}
+    out = codegen.compile_function(fun, stats=stats, fast=True)
+    if gcc is None:
+        assert out is fun and not stats["compiled"]
+        return
+    assert log.read_text().split() == ["build", "build"]  # with -flto, then without
+    assert stats["flags"] == " ".join(f for f in codegen.FAST_FLAGS if not f.startswith("-flto"))
+    assert out.is_a("External") and "failed" not in capsys.readouterr().err
+    x = np.array([0.3, -1.2, 2.5])  # FMA contraction changes the last bits only
+    assert np.allclose(np.array(out(x)).ravel(), np.array(fun(x)).ravel(), rtol=1e-14, atol=0)
