@@ -215,16 +215,21 @@ def _logging_compiler(tmp_path, body):
     return gcc, log, wrapper
 
 
-def test_a_compiler_killed_by_a_signal_is_not_run_again(cache, tmp_path, monkeypatch, capsys):
-    """A compiler that a signal ended (here SIGTERM; the operating system's out-of-memory
-    kill is SIGKILL) is not retried with other flags: one build, then the VM, said once."""
-    gcc, log, wrapper = _logging_compiler(tmp_path, "kill -TERM $$")
+def _hot_build(tmp_path, monkeypatch, body, name):
+    """A hot Function ``name`` built by a :func:`_logging_compiler` running ``body``, with the
+    accepted-flags memo and the said messages cleared: (gcc or None, log, fun, out, stats)."""
+    gcc, log, wrapper = _logging_compiler(tmp_path, body)
     monkeypatch.setenv("CC", str(wrapper))
     monkeypatch.setattr(codegen, "_ACCEPTED", {})
     monkeypatch.setattr(codegen, "_warned", set())
-    fun = _fun("killed")
-    stats = {}
-    out = codegen.compile_function(fun, stats=stats, fast=True)
+    fun, stats = _fun(name), {}
+    return gcc, log, fun, codegen.compile_function(fun, stats=stats, fast=True), stats
+
+
+def test_a_compiler_killed_by_a_signal_is_not_run_again(cache, tmp_path, monkeypatch, capsys):
+    """A compiler that a signal ended (here SIGTERM; the operating system's out-of-memory
+    kill is SIGKILL) is not retried with other flags: one build, then the VM, said once."""
+    gcc, log, fun, out, stats = _hot_build(tmp_path, monkeypatch, "kill -TERM $$", "killed")
     if gcc is None:
         return
     assert out is fun and not stats["compiled"]
@@ -288,15 +293,9 @@ def test_a_build_that_fails_at_link_time_optimisation_falls_back_without_it(cach
     """The probe accepts -flto=auto but the real build with it fails (an LTO plugin that
     breaks on a large library, or a link step without make's jobserver): the library is built
     once more, with FAST_FLAGS less -flto (still -O3 for this CPU), and no failure is said."""
-    gcc, log, wrapper = _logging_compiler(
-        tmp_path, 'for a in "$@"; do case "$a" in -flto*) echo "lto1: fatal" >&2; exit 1;; '
-                  f'esac; done\nexec {shutil.which("gcc") or "false"} "$@"')
-    monkeypatch.setenv("CC", str(wrapper))
-    monkeypatch.setattr(codegen, "_ACCEPTED", {})
-    monkeypatch.setattr(codegen, "_warned", set())
-    fun = _fun("lto_fails")
-    stats = {}
-    out = codegen.compile_function(fun, stats=stats, fast=True)
+    body = ('for a in "$@"; do case "$a" in -flto*) echo "lto1: fatal" >&2; exit 1;; esac; '
+            f'done\nexec {shutil.which("gcc") or "false"} "$@"')
+    gcc, log, fun, out, stats = _hot_build(tmp_path, monkeypatch, body, "lto_fails")
     if gcc is None:
         assert out is fun and not stats["compiled"]
         return
