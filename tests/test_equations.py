@@ -117,6 +117,34 @@ def test_compiled_and_symbolic_ode_agree_and_compilation_is_an_argument(arm, rng
         eq.ode(jacobian="broyden")
 
 
+def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bit(rng):
+    """The optimisation's per-point derivatives compiled (the plain flags: for this CPU,
+    without contraction) equal the VM's to the bit, so its NLPs, whose IPOPT paths move with
+    rounding, see the same numbers compiled or not (problem size decides). Oracle: the VM
+    Functions on 20 random points (states, accelerations, inputs and multipliers). The
+    rigid planar arm, whose derivatives (19k instructions for the Hessian) compile in
+    seconds; with modes they take a minute or more (the spherical arm with one mode per
+    field: 222 s for the Jacobian's register allocation), and the same held on four
+    bundled models, measured."""
+    from flexarm.codegen import compiler
+
+    model = load_model("planar_rp", {"link2.modes.bending": 0})
+    eq, p = model.equations, model.dynamics.parameter_values
+    (jac_c, hess_c), (jac_v, hess_v) = eq.point_derivatives(True), eq.point_derivatives(False)
+    assert jac_c.is_a("External") == hess_c.is_a("External") == (compiler() is not None)
+    points = []
+    for _ in range(20):
+        x, u = random_state(model, rng)
+        points.append(np.concatenate([x, rng.uniform(-50.0, 50.0, model.nq), u]))
+    Z = np.array(points).T
+    mu = rng.normal(size=(model.nq, Z.shape[1]))
+    P = np.tile(p[:, None], (1, Z.shape[1]))
+    N = Z.shape[1]
+    assert np.array_equal(np.array(jac_c.map(N)(Z, P)), np.array(jac_v.map(N)(Z, P)))
+    H_c, H_v = np.array(hess_c.map(N)(Z, mu, P)), np.array(hess_v.map(N)(Z, mu, P))
+    assert np.array_equal(H_c, H_v) and np.abs(H_v).max() > 0
+
+
 def test_models_of_one_structure_share_their_equations(arm):
     other = arm.with_overrides({"payload.mass": 0.5})
     assert other.equations is arm.equations
