@@ -132,14 +132,14 @@ def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bi
     eq, p = model.equations, model.dynamics.parameter_values
     (jac_c, hess_c), (jac_v, hess_v) = eq.point_derivatives(True), eq.point_derivatives(False)
     assert jac_c.is_a("External") == hess_c.is_a("External") == (compiler() is not None)
+    N = 20
     points = []
-    for _ in range(20):
+    for _ in range(N):
         x, u = random_state(model, rng)
         points.append(np.concatenate([x, rng.uniform(-50.0, 50.0, model.nq), u]))
     Z = np.array(points).T
-    mu = rng.normal(size=(model.nq, Z.shape[1]))
-    P = np.tile(p[:, None], (1, Z.shape[1]))
-    N = Z.shape[1]
+    mu = rng.normal(size=(model.nq, N))
+    P = np.tile(p[:, None], (1, N))
     assert np.array_equal(np.array(jac_c.map(N)(Z, P)), np.array(jac_v.map(N)(Z, P)))
     H_c, H_v = np.array(hess_c.map(N)(Z, mu, P)), np.array(hess_v.map(N)(Z, mu, P))
     assert np.array_equal(H_c, H_v) and np.abs(H_v).max() > 0
