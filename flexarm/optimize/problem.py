@@ -38,7 +38,7 @@ from .transcription import Collocation, MultipleShooting, Transcription, hermite
 
 __all__ = ["DesignOptions", "PTPProblem",
            "optimize_ptp", "quasi_static_path", "transcription_method", "END_RESTS", "LOOPS",
-           "REST_BAND"]
+           "REST_BAND", "DYNAMIC_RANGE"]
 
 #: What a closed-loop design may ask of the models after the first at T (PTPProblem's end_rest).
 END_RESTS = ("nominal", "held", "all")
@@ -860,9 +860,15 @@ def _guess(m, warm, index, q0, qT, tau0, tauT, T0, N):
 
 
 
-#: How close to rest at T the modes must end, in units of each mode's scale (its peak
-#: quasi-static deflection, and that times its rate): see ``_rest_at_end``.
+#: How close to rest at T the modes must end, in units of each mode's peak quasi-static
+#: deflection along the move (and of that times its rate): see ``_rest_at_end``.
 REST_BAND = 1e-3
+
+#: A mode's scale in units of its peak quasi-static deflection: the optimum's deflection is
+#: dynamic (the vibration the move excites and the optimisation then cancels), an order
+#: larger than the quasi-static one (a scale of the quasi-static deflection itself put the
+#: optimum's variables 10 to 100 off order one and IPOPT took ten times the iterations).
+DYNAMIC_RANGE = 10.0
 
 
 def _rest_at_end(ledger, m, e):
@@ -878,11 +884,12 @@ def _rest_at_end(ledger, m, e):
     joints = list(range(nj)) + list(range(n, n + nj))
     modes = [i for i in range(2 * n) if i not in joints]
     labels = _state_labels(m)
+    band = REST_BAND / DYNAMIC_RANGE  # e is in units of the scales
     ledger.add(f"rest at T of {m.name}'s joints", e[joints] == 0, [1.0],
                [labels[i] for i in joints])
     if modes:
         ledger.add(f"rest at T of {m.name}'s modes",
-                   ledger.opti.bounded(-REST_BAND, e[modes], REST_BAND), [1.0],
+                   ledger.opti.bounded(-band, e[modes], band), [1.0],
                    [labels[i] for i in modes])
 
 
@@ -917,8 +924,9 @@ def _scales(m, path, T0, N, rate):
     quasi-static path (:func:`quasi_static_path`: the static deflection under gravity plus the
     one the inertial loads of the move ask), floored at 1e-3 of the largest mode's so that a
     mode the move does not excite (an out-of-plane bending of a planar move) keeps a finite
-    scale. Rates and accelerations: a joint's rate bound and that over a quarter of the
-    horizon; a mode's deflection times its rate omega_i = sqrt(K_ii / M_ii) (its natural
+    scale, times :data:`DYNAMIC_RANGE` (the optimum's deflection is dynamic). Rates and
+    accelerations: a joint's rate bound and that over a quarter of the horizon; a mode's
+    displacement scale times its rate omega_i = sqrt(K_ii / M_ii) (its natural
     frequency at the start), but no faster than the grid resolves (1 / h, h = T / N: over an
     interval an unresolved mode moves to its new quasi-static deflection and no faster), and
     that squared. (Rates of ten and accelerations of a hundred times the displacements put a
@@ -935,7 +943,7 @@ def _scales(m, path, T0, N, rate):
     if fi:
         peak = np.max(np.abs(q[:, fi]), axis=0)
         top = float(np.max(peak))
-        qs[fi] = np.maximum(peak, 1e-3 * top if top > 0 else 1e-6)
+        qs[fi] = DYNAMIC_RANGE * np.maximum(peak, 1e-3 * top if top > 0 else 1e-6)
     other = np.setdiff1d(np.arange(nj, m.nq), fi)
     if other.size:
         qs[other] = np.maximum(np.max(np.abs(q[:, other]), axis=0), 1e-6)
