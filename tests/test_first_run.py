@@ -199,3 +199,69 @@ def test_a_terminated_builder_ends_its_compiler_and_removes_its_files(
         os.kill(compiler_pid, 0)
     assert sorted(p.name for p in cache.iterdir()) == []
     assert out.compiled() is None
+
+
+def test_a_build_ahead_returns_at_once_and_a_later_call_loads_its_library(cache):
+    """compile_function(ahead=True) from an empty cache starts a detached builder and returns
+    None; a later call for the same Function waits for that builder instead of compiling
+    again and loads its library (cached, no compile time of its own). Oracle: the VM
+    Function's values, to the bit."""
+    fun = _fun("ahead_fun")
+    X = np.random.default_rng(5).normal(size=(3, 4))
+    assert codegen.compile_function(fun, ahead=True) is None
+    if not HAVE_CC:
+        return
+    assert list(codegen.cache_dir().glob("ahead_fun-*.lock"))  # the builder holds its lock
+    stats = {}
+    lib = codegen.compile_function(fun, stats=stats)
+    assert lib.is_a("External") and stats["cached"] and stats["compile_s"] == 0.0
+    assert np.array_equal(np.array(lib.map(4)(X)), np.array(fun.map(4)(X)))
+    assert not list(codegen.cache_dir().glob("*.lock"))
+    assert codegen.compile_function(fun, ahead=True).is_a("External")  # cached: loaded
+
+
+def test_a_library_built_with_common_subexpressions_eliminated_equals_the_vm_to_the_bit(cache):
+    """cse=True builds the library from the Function with its common subexpressions
+    eliminated (in the background builder here) while the caller evaluates the Function as
+    given: a subexpression computed once or twice is the same number, so the values agree to
+    the bit. Oracle: the Function without elimination on the VM, on a Function whose
+    repeated subexpression the elimination merges (fewer instructions)."""
+    x = ca.SX.sym("x", 3)
+    rep = lambda: ca.sin(x[0] * x[1]) + ca.exp(x[2])  # noqa: E731, built twice
+    fun = ca.Function("cse_fun", [x], [ca.vertcat(rep() * x[0], rep() / (1 + x[1] ** 2))])
+    merged = ca.Function("cse_fun", [x], fun.call([x]), {"cse": True})
+    assert merged.n_instructions() < fun.n_instructions()
+    X = np.random.default_rng(7).normal(size=(3, 6))
+    out = codegen.compile_function(fun, background=True, cse=True)
+    if not HAVE_CC:
+        return
+    assert codegen.wait_for_builds(300)
+    lib = codegen.compile_function(fun, background=True, cse=True)
+    assert lib.is_a("External")
+    assert np.array_equal(np.array(lib.map(6)(X)), np.array(fun.map(6)(X)))
+    assert np.array_equal(np.array(out.map(6)(X)), np.array(fun.map(6)(X)))
+
+
+def test_the_vms_map_over_every_core_equals_the_serial_map_to_the_bit():
+    """vm_map spreads the points over the cores (CasADi's thread map); each point is
+    evaluated on its own, so the values are the serial map's to the bit. Oracle: the serial
+    map on 50 random points."""
+    fun = _fun("vm_map_fun")
+    X = np.random.default_rng(11).normal(size=(3, 50))
+    assert np.array_equal(np.array(codegen.vm_map(fun, 50)(X)), np.array(fun.map(50)(X)))
+
+
+def test_a_builder_lowers_its_own_and_its_sessions_priority():
+    """The builder leads its own session, which Linux's autogroups weigh as a whole against
+    the caller's: it lowers its process's niceness and, where autogroups exist, its
+    session's. Oracle: os.nice(0) and /proc/self/autogroup of a process that called it (a
+    new session of its own, as a builder's)."""
+    from flexarm.runtime import _build_worker
+
+    code = ("import os, sys; sys.path.insert(0, sys.argv[1]); import _build_worker as w; "
+            "w._nice(7); g = '/proc/self/autogroup'; "
+            "print(os.nice(0), open(g).read().split()[-1] if os.path.exists(g) else 7)")
+    done = subprocess.run([sys.executable, "-I", "-c", code,
+                           os.path.dirname(_build_worker.__file__)], capture_output=True,
+                          text=True, start_new_session=True, check=True)
+    assert done.stdout.split() == ["7", "7"]

@@ -134,6 +134,13 @@ def _spd_solve(M, B):
     return _ldl_solve(_ldl(M), B)
 
 
+def _external_options(diff_in, jacobian):
+    """The options of a compiled product's external: its Jacobian by forward differences, or
+    from the companion compiled beside it for the inputs ``diff_in``."""
+    return ({"enable_fd": True, "fd_method": "forward"} if jacobian == "differences"
+            else {"is_diff_in": diff_in})
+
+
 def _check_jacobian(jacobian):
     if jacobian not in JACOBIANS:
         raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, not {jacobian!r}.")
@@ -285,8 +292,7 @@ class Equations:
         """``fun`` compiled with ``companions`` (or with forward differences), loaded once
         (``background``: see :func:`flexarm.runtime.codegen.compile_function`)."""
         stats = {}
-        options = ({"enable_fd": True, "fd_method": "forward"} if jacobian == "differences"
-                   else {"is_diff_in": diff_in})
+        options = _external_options(diff_in, jacobian)
         # the ODE is the integrators' hot loop: -O3 with FMA when its pieces are small
         # (codegen.FAST_FLAGS); the implicit residual also serves the NLPs, whose IPOPT
         # outcomes move with rounding, so it keeps the plain flags (the VM's values)
@@ -411,12 +417,39 @@ class Equations:
                            [A, B, ca.MX(2 * n, p.shape[0])], ["x", "tau", "p", "out_xdot"],
                            ["jac_xdot_x", "jac_xdot_tau", "jac_xdot_p"])
 
+    def build_ahead(self, jacobian="differences"):
+        """Start compiling the ODE (with ``jacobian``, as :meth:`ode`) and the energies
+        (:meth:`energy`) in a background process when they are not cached, and return at
+        once: a simulation later in this run (an optimisation's replay) then loads them
+        instead of waiting for the compiler (:meth:`ode` waits for a build in flight).
+        Nothing happens without a compiler.
+
+        Parameters
+        ----------
+        jacobian : {"exact", "differences", "stiff"}
+            The Jacobian the later simulation asks for.
+        """
+        _check_jacobian(jacobian)
+        if compiler() is None:
+            return
+        if ("ode", jacobian) not in self._products:
+            fun, companions = self._ode_function(jacobian)
+            compile_function(fun, companions, _external_options([True, True, False], jacobian),
+                             fast=True, ahead=True)
+        if ("energy", True) not in self._products:
+            compile_function(self.parametric["energy"], ahead=True)
+
     def _compiled_ode(self, jacobian):
-        # composed of pieces (module notes): gcc's time grows steeply with one C function's
-        # size, not with their number
         if compiler() is None:  # on CasADi's VM one SX Function is faster than the pieces
             return self._compile("ode", self.parametric["ode"], (), [True, True, False],
                                  jacobian)
+        fun, companions = self._ode_function(jacobian)
+        return self._compile("ode", fun, companions, [True, True, False], jacobian)
+
+    def _ode_function(self, jacobian):
+        """The compiled ODE's composed Function and its Jacobian companions."""
+        # composed of pieces (module notes): gcc's time grows steeply with one C function's
+        # size, not with their number
         pieces, forces, solve = self._memo(("ode_pieces",), self._ode_pieces)
         name = f"{self.name}_ode"
         x, tau, p, q, qd = self._mx_symbols()
@@ -438,7 +471,7 @@ class Equations:
                               ["x", "tau", "p", "out_xdot"],
                               ["jac_xdot_x", "jac_xdot_tau", "jac_xdot_p"], {"cse": True})
             companions = (jac,)
-        return self._compile("ode", fun, companions, [True, True, False], jacobian)
+        return fun, companions
 
     def implicit(self, compiled=True, jacobian="differences", background=False):
         """The implicit residual ``(q, qd, qdd, tau, p) -> M(q) qdd - rhs(q, qd, tau)``.
@@ -592,9 +625,9 @@ class Equations:
 
     def point_derivatives(self, compiled=True):
         """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit residual r,
-        z = (q, qd, qdd, tau), with common subexpressions eliminated (the optimisation's
-        collocation points). Compiled once per model structure when asked and a compiler
-        exists, in the background when not cached: until the libraries are built they are
+        z = (q, qd, qdd, tau) (the optimisation's collocation points). Compiled once per
+        model structure when asked and a compiler exists, with common subexpressions
+        eliminated, in the background when not cached: until the libraries are built they are
         :class:`flexarm.runtime.codegen.Switching` Functions on CasADi's VM (the same values
         to the bit), whose ``map`` switches as a whole.
 
@@ -612,13 +645,16 @@ class Equations:
         r = self.parametric["implicit"](s["q"], s["qd"], s["qdd"], s["tau"], s["p"])
         mu = ca.SX.sym("mu", self.nq)
         H = ca.hessian(ca.dot(mu, r), z)[0]
+        # without common-subexpression elimination: on the VM it saves less than it costs
+        # (seconds on the Hessian, every run); the compiled libraries have it, done by their
+        # builders (the same values to the bit)
         jac = ca.Function(f"{self.name}_point_jac", [z, s["p"]], [ca.jacobian(r, z)],
-                          ["z", "p"], ["J"], {"cse": True})
+                          ["z", "p"], ["J"])
         hess = ca.Function(f"{self.name}_point_hess", [z, mu, s["p"]],
-                           [ca.tril2symm(ca.tril(H))], ["z", "mu", "p"], ["H"], {"cse": True})
+                           [ca.tril2symm(ca.tril(H))], ["z", "mu", "p"], ["H"])
         if not compiled:
             return jac, hess
         # long straight-line code whose compile would dominate a first run: built by detached
         # processes (both at once) while the caller starts on CasADi's VM, the same values to
         # the bit (flexarm.runtime.codegen, module notes)
-        return tuple(compile_function(f, background=True) for f in (jac, hess))
+        return tuple(compile_function(f, background=True, cse=True) for f in (jac, hess))

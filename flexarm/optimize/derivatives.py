@@ -5,6 +5,8 @@ each model's equations compile (``Equations.point_derivatives``)."""
 import casadi as ca
 import numpy as np
 
+from ..runtime.codegen import vm_map
+
 __all__ = ["COMPILE_FROM_POINTS", "pointwise_derivatives"]
 
 # Compiled, the per-point derivatives run several times faster than on CasADi's VM; the
@@ -55,8 +57,10 @@ def pointwise_derivatives(opti, heavy):
         start += n * K
         scale = np.tile(b.scale, K)
         mu = ca.reshape(scale * lam_g[rows.tolist()], n, K)
-        Js = jac_pt.map(K)(b.Z, p)
-        Hs = hess_pt.map(K)(b.Z, mu, p)
+        # on the VM (no compiler, or too few points to compile) over every core
+        spread = (lambda f: vm_map(f, K)) if _on_vm(jac_pt) else (lambda f: f.map(K))
+        Js = spread(jac_pt)(b.Z, p)
+        Hs = spread(hess_pt)(b.Z, mu, p)
         Jb = ca.diagcat(*ca.horzsplit(Js, nz))
         Hb = ca.diagcat(*ca.horzsplit(Hs, nz))
         jac_rows.append(_select(rows, ng).T @ (ca.diag(ca.DM(scale)) @ (Jb @ E)))
@@ -67,6 +71,11 @@ def pointwise_derivatives(opti, heavy):
     return {"jac_g": ca.Function("jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
             "hess_lag": ca.Function("hess_lag", [x, p, lam_f, lam_g], [H],
                                     ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])}
+
+
+def _on_vm(fun):
+    """Whether ``fun`` is an SX Function (CasADi's VM), not a compiled or switching one."""
+    return fun.is_a("SXFunction")
 
 
 def _select(rows, n):

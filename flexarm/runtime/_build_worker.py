@@ -6,10 +6,13 @@ Run as a script by path (``python -I _build_worker.py JOB``), so that it imports
 standard library and CasADi, never flexarm. ``JOB`` is a JSON file::
 
     {"cc": ..., "source": ..., "functions": [serialised Function, ...], "lock": ...,
-     "stages": [[flags, library, niceness], ...]}
+     "cse": bool, "stages": [[flags, library, niceness], ...]}
+
+(``niceness`` the stage's priority, absolute: 0 normal, 19 lowest.)
 
 The Functions are deserialised and their C source generated here (``source``, one file, the
-first Function's name exported as the library's), so the caller pays neither.
+first Function's name exported as the library's), so the caller pays neither; with ``cse``
+the first one's common subexpressions are eliminated first (an SX Function).
 
 Each stage compiles ``source`` into a temporary file beside its library (the same folder, so
 the final ``os.replace`` is atomic), flushes it to disk and only then gives it the
@@ -40,6 +43,21 @@ def _stop(signum, frame):
     raise _Stop
 
 
+def _nice(niceness):
+    """Lower this process's priority to ``niceness`` (never raise it). Linux's autogroups
+    weigh each session as a whole, and the builder leads its own: its session's niceness
+    is set too, or the process's alone would change nothing against the caller's."""
+    try:
+        os.nice(max(0, niceness - os.nice(0)))
+    except OSError:
+        pass
+    try:
+        with open("/proc/self/autogroup", "w") as fh:
+            fh.write(str(niceness))
+    except OSError:  # no autogroups here (or not allowed): the process's niceness holds
+        pass
+
+
 def main(job_path):
     """Run the build described by the JSON file ``job_path`` (module notes).
 
@@ -59,19 +77,22 @@ def main(job_path):
         signal.signal(sig, _stop)
     proc, tmp = None, None
     try:
+        # the first stage's priority from the start: generating the C source is work too
+        _nice(job["stages"][0][2] if job["stages"] else 0)
         import casadi as ca
 
         gen = ca.CodeGenerator(os.path.basename(job["source"]), {"with_header": False})
-        for text in job["functions"]:
-            gen.add(ca.Function.deserialize(text))
+        for k, text in enumerate(job["functions"]):
+            fun = ca.Function.deserialize(text)
+            if k == 0 and job.get("cse"):  # the same values to the bit, shorter code
+                args = fun.sx_in()
+                fun = ca.Function(fun.name(), args, fun.call(args), fun.name_in(),
+                                  fun.name_out(), {"cse": True})
+            gen.add(fun)
         gen.generate(os.path.dirname(job["source"]) + os.sep)
         del gen
         for flags, library, niceness in job["stages"]:
-            if niceness:
-                try:
-                    os.nice(niceness)
-                except OSError:
-                    pass
+            _nice(niceness)
             tmp = f"{library}.{os.getpid()}.tmp"
             proc = subprocess.Popen([job["cc"], *flags, job["source"], "-o", tmp],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -64,6 +64,7 @@ from pathlib import Path
 import casadi as ca
 
 __all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "wait_for_builds",
+           "vm_map",
            "Switching", "FLAGS", "PORTABLE_FLAGS", "FAST_FLAGS", "FAST_LIMIT", "QUICK_FLAGS"]
 
 #: gcc flags of every compiled Function: for this CPU, without contraction (CasADi's VM's values)
@@ -130,7 +131,7 @@ def largest_piece(funs):
 
 
 def compile_function(fun, companions=(), options=None, stats=None, fast=False,
-                     background=False):
+                     background=False, cse=False, ahead=False):
     """Return ``fun`` compiled to C, loaded once as a CasADi external, or ``fun`` itself.
 
     Parameters
@@ -157,12 +158,24 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         builder (module notes) and return a :class:`Switching` Function, on the VM until the
         build is in the cache. A library cached with :data:`QUICK_FLAGS` only is loaded, and
         the build with the plain flags started for the next runs. Not with ``fast``.
+    cse : bool
+        Build the library from ``fun`` with its common subexpressions eliminated (the values
+        are the same to the bit: a subexpression computed once or twice gives the same
+        number), in the builder when it is a background one: on a per-point Hessian the
+        elimination takes seconds the caller need not wait for, and on the VM it saves less
+        than it costs. ``fun`` itself (on the VM until the build is in) is used as given.
+    ahead : bool
+        When no library of ``fun`` is cached, start a detached builder with the flags a
+        build here would use first and return None at once (a Function needed later, e.g.
+        a replay's ODE while an optimisation runs). A later call for the same Function, in
+        any process, waits for that builder rather than compiling it again.
 
     Returns
     -------
-    casadi.Function
+    casadi.Function or None
         The external (``fun`` on CasADi's virtual machine without a compiler; a
-        :class:`Switching` Function while a background build runs).
+        :class:`Switching` Function while a background build runs; None when ``ahead``
+        started a build).
     """
     stats = {} if stats is None else stats
     stats.update(compile_s=0.0, cached=False, compiled=False, library=None, flags=None)
@@ -171,7 +184,7 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
     if cc is None:
         _say("nocc", "no C compiler found (or FLEXARM_CODEGEN=0): running on CasADi's virtual "
                      "machine, slower but the same numbers.")
-        return fun
+        return None if ahead else fun
     with _CASADI:
         tries = [FLAGS, PORTABLE_FLAGS]
         if fast and largest_piece((fun, *companions)) <= FAST_LIMIT:
@@ -183,6 +196,8 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         for f in (fun, *companions):
             serialized.append(f.serialize())
             functions.update(serialized[-1].encode())
+        if cse:  # other C code from the same Functions
+            functions.update(b"cse")
         libraries = [(flags, _library(name, functions, flags, cc)) for flags in tries]
         if libraries[0][1].exists():  # built before with the preferred flags: no compiler
             return _load(name, *libraries[0], options, stats)
@@ -195,8 +210,30 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         if lib.exists():
             with _CASADI:
                 return _load(name, flags, lib, options, stats)
+    if ahead:
+        flags, lib = accepted[0]
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        lock = lib.with_suffix(".lock")
+        if not lib.exists() and _take_lock(lock):
+            try:
+                _spawn(name, serialized, cc, [(flags, lib, 0)], lock, cse)
+            except BaseException:
+                lock.unlink(missing_ok=True)
+                raise
+            _say(f"ahead-{lib.name}", f"compiling {name} to C in the background for later "
+                                      f"(cached in {lib.parent}).")
+        return None
     if background and not fast:
-        return _in_background(name, fun, serialized, options, stats, cc, functions, accepted)
+        return _in_background(name, fun, serialized, options, stats, cc, functions, accepted,
+                              cse)
+    if _await_builder(accepted[0][1]):  # another process (or a build ahead) built it
+        for flags, lib in accepted:
+            if lib.exists():
+                with _CASADI:
+                    return _load(name, flags, lib, options, stats)
+    if cse:
+        with _CASADI:
+            fun = _eliminated(fun)
     failure = None
     for flags, lib in accepted:
         try:
@@ -208,6 +245,23 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
     _say(f"ccfail-{name}", f"compiling {name} failed ({failure}); running on CasADi's "
                            "virtual machine.")
     return fun
+
+
+def _eliminated(fun):
+    """The SX Function ``fun`` with its common subexpressions eliminated."""
+    args = fun.sx_in()
+    return ca.Function(fun.name(), args, fun.call(args), fun.name_in(), fun.name_out(),
+                       {"cse": True})
+
+
+def _await_builder(lib):
+    """Wait while a live process holds the build lock of ``lib``; whether one did."""
+    lock = lib.with_suffix(".lock")
+    waited = False
+    while lock.exists() and _holder(lock):
+        waited = True
+        time.sleep(0.1)
+    return waited
 
 
 class _CompilerFailed(Exception):
@@ -366,19 +420,22 @@ def _take_lock(lock):
     return False
 
 
-def _in_background(name, fun, serialized, options, stats, cc, functions, accepted):
+def _in_background(name, fun, serialized, options, stats, cc, functions, accepted, cse):
     """``fun`` as a :class:`Switching` Function while a detached builder compiles it, or its
     quick library when only that is cached (module notes)."""
     flags, lib = accepted[0]
     quick = _library(name, functions, QUICK_FLAGS, cc)
     lock = lib.with_suffix(".lock")
-    stages = [(flags, lib, 10)]
+    # niced (10, then 15): the caller's solve on the VM (over every core) and a build ahead
+    # (the replay's ODE, needed for sure) keep their cores; the quick build takes what they
+    # leave, and helps a long solve
+    stages = [(flags, lib, 15)]
     if not quick.exists() and _accepts(cc, QUICK_FLAGS):
-        stages.insert(0, (QUICK_FLAGS, quick, 0))
+        stages.insert(0, (QUICK_FLAGS, quick, 10))
     lib.parent.mkdir(parents=True, exist_ok=True)
     if _take_lock(lock):
         try:
-            _spawn(name, serialized, cc, stages, lock)
+            _spawn(name, serialized, cc, stages, lock, cse)
         except BaseException:
             lock.unlink(missing_ok=True)
             raise
@@ -394,13 +451,14 @@ def _in_background(name, fun, serialized, options, stats, cc, functions, accepte
     return Switching(fun, build, options=options)
 
 
-def _spawn(name, serialized, cc, stages, lock):
+def _spawn(name, serialized, cc, stages, lock, cse=False):
     """Start the detached builder of the ``serialized`` Functions (it generates their C source
-    itself, off this process's time), its process's id written into ``lock``."""
+    itself, off this process's time, after eliminating the first one's common subexpressions
+    when ``cse``), its process's id written into ``lock``."""
     folder = Path(tempfile.mkdtemp(prefix=f".build-{name}-", dir=lock.parent))
     job = folder / "job.json"
     job.write_text(json.dumps({"cc": cc, "source": str(folder / f"{name}.c"),
-                               "functions": serialized, "lock": str(lock),
+                               "functions": serialized, "lock": str(lock), "cse": cse,
                                "stages": [[list(f), str(lib), n] for f, lib, n in stages]}))
     proc = subprocess.Popen([sys.executable, "-I", str(_WORKER), str(job)],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -440,6 +498,17 @@ class _Build:
             _say(f"ccfail-{self.name}", f"compiling {self.name} failed ({detail}); running on "
                                         "CasADi's virtual machine.")
         return self.loaded
+
+
+def vm_map(fun, n):
+    """``n`` evaluations of ``fun`` on CasADi's virtual machine, spread over this process's
+    cores (CasADi's ``"thread"`` map: each point on its own, so the values are the serial
+    map's to the bit); serial on one core."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity on this platform
+        cores = os.cpu_count() or 1
+    return fun.map(n, "thread", min(cores, n)) if cores > 1 and n > 1 else fun.map(n)
 
 
 class Switching(ca.Callback):
@@ -507,7 +576,7 @@ class Switching(ca.Callback):
         by differences point by point, as a mapped library's)."""
         if args or self._options:
             return ca.Function.map(self, n, *args)
-        child = Switching(self.vm.map(n), self.build, lambda f: self.wrap(f).map(n),
+        child = Switching(vm_map(self.vm, n), self.build, lambda f: self.wrap(f).map(n),
                           self._options)
         self._children.append(child)  # CasADi does not keep Python callbacks alive
         return child

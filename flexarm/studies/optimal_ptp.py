@@ -20,6 +20,7 @@ from ..optimize import (WARM_START_OPTIONS, DesignOptions, Limits, Objective, PT
 from ..optimize.problem import transcription_method as _method
 from .ptp import build_ptp, design_controller
 from ..optimize.verify import Tolerance, verify
+from ..simulation.simulate import DEFAULT_JACOBIAN
 
 __all__ = ["run_optimal_ptp", "check_grid", "MAX_PERIODS_PER_INTERVAL", "write_results",
            "comparison_table", "OptimalPTP",
@@ -149,6 +150,7 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
     models = [arm.with_overrides(c) for c in cases] if cases else [arm]
     if T is not None:
         check_grid(models, spec["start"], T, N)
+    _replay_ahead(models)
     ctrls = [design_controller(m, spec) for m in models] if cases else [ctrl]
     objective = objective or Objective()
     limits = (limits or Limits()).resolved(arm, spec["start"], spec["target"], T)
@@ -204,6 +206,7 @@ def _run_problem(problem, controller, N, transcription, tolerance, hold, warm_st
     spec["target"] = problem.target[0].tolist()
     if problem.T is not None:
         check_grid(models, spec["start"], problem.T, N)
+    _replay_ahead(models)
     ctrls = [design_controller(m, spec) for m in models]
     method = _method(transcription, N)
     traj = problem.solve(method, guess=warm, progress=progress, ipopt_options=dict(
@@ -213,6 +216,14 @@ def _run_problem(problem, controller, N, transcription, tolerance, hold, warm_st
                      problem.closed_loop, problem.loop,
                      problem.end_rest, problem.objective, problem.limits, tolerance, hold,
                      warm_start if warm is None else warm, transcription, out, run_id)
+
+
+def _replay_ahead(models):
+    """Start compiling the replays' ODE and energies (CVODES's, :func:`verify`) in the
+    background while the optimisation runs: a first run's replay then does not wait for the
+    compiler after the solve."""
+    for equations in {id(m.equations): m.equations for m in models}.values():
+        equations.build_ahead(DEFAULT_JACOBIAN["cvodes"])
 
 
 def _verified(arm, models, ctrls, spec, traj, N, cases, robust, closed_loop, loop, end_rest,
