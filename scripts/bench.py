@@ -496,9 +496,10 @@ def bench_identify():
 
 BUNDLED = ("spherical_rrp", "planar_rp", "revolute_prismatic", "two_link_flexible",
            "three_r_forearm")
-#: Payload offsets of the paper's arm (m), corners and centre of a 0.1 m box in x, y.
-OFFSETS = ([-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [-0.05, 0.05, 0.0], [0.05, 0.05, 0.0],
-           [0.0, -0.07, 0.0])
+#: Payload offsets of the paper's arm (m), centre and corners of a 0.1 m box in x, y (the
+#: test's, tests/test_optimize_any_arm.py).
+BOX_OFFSETS = ([0.0, 0.0, 0.0], [-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [-0.05, 0.05, 0.0],
+           [0.05, 0.05, 0.0])
 
 
 def _cli_optimize(cache, args=()):
@@ -572,7 +573,7 @@ def bench_optimize_any():
                 key=f"optimize_{name}_N{N}_attempts")
     model, _, spec = build_ptp("spherical_rrp", "lqi_paper")
     converged = 0
-    for offset in OFFSETS:
+    for offset in BOX_OFFSETS:
         traj = optimize_ptp(model.with_overrides({"payload.offset": offset}), spec["start"],
                             spec["target"], T=1.5, N=100)
         converged += traj.status == "ok"

@@ -265,3 +265,25 @@ def test_a_builder_lowers_its_own_and_its_sessions_priority():
                            os.path.dirname(_build_worker.__file__)], capture_output=True,
                           text=True, start_new_session=True, check=True)
     assert done.stdout.split() == ["7", "7"]
+
+
+def test_a_hot_function_built_ahead_is_there_with_the_plain_flags_first(cache):
+    """A hot Function (fast=True) built ahead gets the plain flags first (a fraction of
+    -O3's compile time, for the run that asked) and its preferred ones after, niced: the
+    later call loads whichever is there first, and once the builder has ended the fast
+    library is what the next call loads. Oracle: the VM Function's values (the plain
+    library's to the bit; the fast one's to rounding, it may contract)."""
+    fun = _fun("ahead_hot")
+    X = np.random.default_rng(13).normal(size=(3, 5))
+    assert codegen.compile_function(fun, fast=True, ahead=True) is None
+    if not HAVE_CC:
+        return
+    stats = {}
+    first = codegen.compile_function(fun, stats=stats, fast=True)
+    assert stats["cached"] and first.is_a("External")
+    assert np.allclose(np.array(first.map(5)(X)), np.array(fun.map(5)(X)), rtol=1e-14)
+    assert codegen.wait_for_builds(300)
+    again = {}
+    codegen.compile_function(fun, stats=again, fast=True)
+    assert "-O3" in again["flags"]
+    assert len(list(codegen.cache_dir().glob("ahead_hot-*.so"))) == 2

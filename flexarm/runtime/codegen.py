@@ -40,7 +40,17 @@ first with :data:`QUICK_FLAGS` (``-O0``: a fraction of the plain flags' compile 
 straight-line code, whose cost is in gcc's register allocation), then, at a lower priority,
 with :data:`FLAGS` for the runs after. Without contraction, every one of them gives the VM's
 values to the bit, so a problem solved while the build runs follows the same path, and
-reaches the same optimum, as one solved from a warm cache. A library is published under its
+reaches the same optimum, as one solved from a warm cache. Meanwhile the VM maps the points
+over every core (:func:`vm_map`). A builder may also eliminate the Function's common
+subexpressions first (``cse=True``: seconds on a per-point Hessian that the caller, on the
+VM, would not win back; the values are the same to the bit). The builders are niced, and so
+is their session: Linux's autogroups weigh each session as a whole, so a niced process in a
+session of its own would still take a core from the caller's solve.
+
+A Function needed later in the run (an optimisation's replay ODE) can be built ahead
+(``ahead=True``): a detached builder starts, the call returns at once, and the later call
+for it waits for that builder instead of compiling again (so does any call that finds a
+live builder holding the lock of the library it wants). A library is published under its
 name only when whole (an atomic rename after the compiler succeeded), so a builder that is
 killed leaves no library a later run could load; its lock names its process, and a later run
 that finds that process gone builds again. The builder outlives the caller (it is in its own
@@ -214,9 +224,14 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         flags, lib = accepted[0]
         lib.parent.mkdir(parents=True, exist_ok=True)
         lock = lib.with_suffix(".lock")
-        if not lib.exists() and _take_lock(lock):
+        stages = [(flags, lib, 0)]
+        if flags is not FLAGS and any(f is FLAGS for f, _ in accepted):
+            # a hot Function: the plain flags first (a fraction of -O3's compile time, for
+            # this run), its preferred flags niced for the runs after
+            stages = [next(x for x in accepted if x[0] is FLAGS) + (0,), (flags, lib, 15)]
+        if _take_lock(lock):
             try:
-                _spawn(name, serialized, cc, [(flags, lib, 0)], lock, cse)
+                _spawn(name, serialized, cc, stages, lock, cse)
             except BaseException:
                 lock.unlink(missing_ok=True)
                 raise
@@ -226,11 +241,10 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
     if background and not fast:
         return _in_background(name, fun, serialized, options, stats, cc, functions, accepted,
                               cse)
-    if _await_builder(accepted[0][1]):  # another process (or a build ahead) built it
-        for flags, lib in accepted:
-            if lib.exists():
-                with _CASADI:
-                    return _load(name, flags, lib, options, stats)
+    built = _await_builder(accepted)  # another process (or a build ahead) is building it
+    if built is not None:
+        with _CASADI:
+            return _load(name, *built, options, stats)
     if cse:
         with _CASADI:
             fun = _eliminated(fun)
@@ -254,14 +268,18 @@ def _eliminated(fun):
                        {"cse": True})
 
 
-def _await_builder(lib):
-    """Wait while a live process holds the build lock of ``lib``; whether one did."""
-    lock = lib.with_suffix(".lock")
-    waited = False
-    while lock.exists() and _holder(lock):
-        waited = True
+def _await_builder(accepted):
+    """Wait while a live process holds the build lock of the first of the ``accepted``
+    (flags, library) pairs and none of their libraries exists: the first pair whose library
+    exists then, or None (no builder, or it ended without one)."""
+    lock = accepted[0][1].with_suffix(".lock")
+    while True:
+        for flags, lib in accepted:
+            if lib.exists():
+                return flags, lib
+        if not (lock.exists() and _holder(lock)):
+            return None
         time.sleep(0.1)
-    return waited
 
 
 class _CompilerFailed(Exception):
