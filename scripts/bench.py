@@ -495,7 +495,7 @@ def bench_identify():
 
 
 BUNDLED = ("spherical_rrp", "planar_rp", "revolute_prismatic", "two_link_flexible",
-           "three_r_forearm")
+           "three_r_forearm", "ur5_flexible")
 #: Payload offsets of the paper's arm (m), centre and corners of a 0.1 m box in x, y (the
 #: test's, tests/test_optimize_any_arm.py).
 BOX_OFFSETS = ([0.0, 0.0, 0.0], [-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [-0.05, 0.05, 0.0],

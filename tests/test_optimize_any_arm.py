@@ -135,7 +135,13 @@ FEW_MODES = {
     "revolute_prismatic": {"link1.modes.bending": 1, "link2.modes.bending": 1},
     "two_link_flexible": {"link1.modes.bending": 1, "link2.modes.bending": 1},
     "three_r_forearm": {"link3.modes.bending": 1, "link3.modes.torsion": 1},
+    "ur5_flexible": {"flexible.forearm_link.modes.bending": 1,
+                     "flexible.forearm_link.modes.torsion": 1},
 }
+#: Bundled arms whose modes the default grid over 1 s does not resolve (the UR5's forearm:
+#: 48-66 Hz against 16 Hz for omega h <= 1 at h = 10 ms): their tip is checked as on a
+#: coarse grid (the joints agree, and verify names the unresolved modes and by how much).
+UNRESOLVED_AT_DEFAULT = {"ur5_flexible"}
 
 
 @pytest.fixture(scope="module")
@@ -252,9 +258,12 @@ def test_the_coarse_nlp_is_radau_of_its_own_input():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(FEW_MODES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow)
+                                  if n == "ur5_flexible" else n for n in sorted(FEW_MODES)])
 def test_a_bundled_manoeuvre_converges_on_the_default_grid(name):
-    _converges_and_agrees(*_bundled(name), N=100)
+    """(ur5_flexible is slow: six joints, its per-point derivatives compile in the
+    background for minutes while it solves on the VM.)"""
+    _converges_and_agrees(*_bundled(name), N=100, coarse=name in UNRESOLVED_AT_DEFAULT)
 
 
 #: Payload centres of the paper's arm (m): the centre and the corners of a 0.1 m box in x, y.
