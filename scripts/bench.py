@@ -536,8 +536,10 @@ def bench_first_run():
         background = time.perf_counter() - t
         warm, again = _cli_optimize(cache)
         load_after = os.getloadavg()[0]
+    # the NLP's optimum (the replays differ in the last bits: the first run's replay ODE is
+    # built with the plain flags, later ones with the fast flags)
     same = (first.get("nlp_iterations") == again.get("nlp_iterations")
-            and first.get("residual_tip") == again.get("residual_tip"))
+            and first.get("peak_tau") == again.get("peak_tau"))
     row("first run, empty cache (wall, everything)", cold, "s",
         f"{first.get('status')}, {first.get('nlp_iterations')} iterations; load "
         f"{load:.1f}", key="optimize_first_run_cold_s")
@@ -548,7 +550,7 @@ def bench_first_run():
         f"{load_after:.1f}", key="optimize_first_run_warm_s")
     row("  cold / warm", cold / warm, "x", "target at most 2",
         key="optimize_first_run_ratio")
-    row("  same optimum (iterations, residuals) cold and warm", int(same), "",
+    row("  same optimum (iterations, peak inputs) cold and warm", int(same), "",
         key="optimize_first_run_same")
     row("  load average (1 min) before the cold run", load, "",
         key="optimize_first_run_load")
