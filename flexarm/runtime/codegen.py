@@ -521,7 +521,20 @@ class _Build:
 def vm_map(fun, n):
     """``n`` evaluations of ``fun`` on CasADi's virtual machine, spread over this process's
     cores (CasADi's ``"thread"`` map: each point on its own, so the values are the serial
-    map's to the bit); serial on one core."""
+    map's to the bit); serial on one core.
+
+    Parameters
+    ----------
+    fun : casadi.Function
+        A Function on the VM (an SX Function).
+    n : int
+        The number of evaluations (points).
+
+    Returns
+    -------
+    casadi.Function
+        ``fun.map(n)``, threaded over the cores.
+    """
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # no affinity on this platform
