@@ -180,7 +180,8 @@ def test_a_terminated_builder_ends_its_compiler_and_removes_its_files(
         cache, tmp_path, monkeypatch):
     """SIGTERM (what a shutdown sends) ends the builder mid-compile: it ends its compiler
     too, removes the half-written temporary, its build folder and its lock, and publishes
-    nothing. Oracle: the compiler's process is gone and the cache holds no file."""
+    nothing. Oracle: the compiler's process is gone and the cache holds no file but the
+    build slots' (empty files, flocked only while a builder lives)."""
     monkeypatch.setenv("CC", str(_hanging_compiler(tmp_path)))
     codegen._ACCEPTED.clear()
     started = tmp_path / "started"
@@ -197,7 +198,7 @@ def test_a_terminated_builder_ends_its_compiler_and_removes_its_files(
     assert codegen.wait_for_builds(60)
     with pytest.raises(ProcessLookupError):
         os.kill(compiler_pid, 0)
-    assert sorted(p.name for p in cache.iterdir()) == []
+    assert sorted(p.name for p in cache.iterdir() if not p.name.startswith(".slot-")) == []
     assert out.compiled() is None
 
 
@@ -287,3 +288,27 @@ def test_a_hot_function_built_ahead_is_there_with_the_plain_flags_first(cache):
     codegen.compile_function(fun, stats=again, fast=True)
     assert "-O3" in again["flags"]
     assert len(list(codegen.cache_dir().glob("ahead_hot-*.so"))) == 2
+
+
+def test_builds_for_the_next_runs_take_the_caches_one_slot_in_turn(tmp_path):
+    """A stage that builds for the next runs (niced to LATER) first takes the cache's one
+    build slot, so that a first run of many models does not run all their compilers at
+    once. Oracle: while another process holds the slot a second taker waits (and gives up
+    after its timeout here); once that process has ended (the flock goes with it, however
+    it ends) the slot is free."""
+    from flexarm.runtime import _build_worker
+
+    holder = subprocess.Popen(
+        [sys.executable, "-I", "-c", "import sys, time; sys.path.insert(0, sys.argv[1]); "
+         "import _build_worker as w; fh = w._slot(sys.argv[2]); print('held', flush=True); "
+         "time.sleep(60)", os.path.dirname(_build_worker.__file__), str(tmp_path)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert _build_worker._slot(str(tmp_path), timeout=1.0) is None
+    finally:
+        holder.kill()
+        holder.wait()
+    fh = _build_worker._slot(str(tmp_path), timeout=5.0)
+    assert fh is not None
+    fh.close()

@@ -8,7 +8,11 @@ standard library and CasADi, never flexarm. ``JOB`` is a JSON file::
     {"cc": ..., "source": ..., "functions": [serialised Function, ...], "lock": ...,
      "cse": bool, "stages": [[flags, library, niceness], ...]}
 
-(``niceness`` the stage's priority, absolute: 0 normal, 19 lowest.)
+(``niceness`` the stage's priority, absolute: 0 normal, 19 lowest.) A niced stage first
+takes a build slot of the cache: one of :data:`QUICK_SLOTS` for a quick stage, the one
+"later" slot for a stage at :data:`LATER` (a build for the next runs), so that however many
+models a run (or a test suite) starts, at most that many compilers run at once; a build
+ahead (niceness 0, needed now) takes none.
 
 The Functions are deserialised and their C source generated here (``source``, one file, the
 first Function's name exported as the library's), so the caller pays neither; with ``cse``
@@ -32,7 +36,7 @@ import signal
 import subprocess
 import sys
 
-__all__ = ["main"]
+__all__ = ["main", "LATER", "QUICK_SLOTS"]
 
 
 class _Stop(Exception):
@@ -41,6 +45,51 @@ class _Stop(Exception):
 
 def _stop(signum, frame):
     raise _Stop
+
+
+#: A stage this niced builds for the next runs (codegen's plain stage of a background build,
+#: the fast stage of a build ahead): such stages take the cache's one "later" slot in turn.
+LATER = 15
+#: Quick stages (niced, but below LATER) compiling at once, per cache.
+QUICK_SLOTS = 2
+
+
+def _slot(folder, slots=1, kind="later", timeout=None):
+    """Hold one of the ``slots`` build slots of ``kind`` of the cache ``folder`` (an
+    exclusive ``flock`` on ``.slot-KIND-K``, released when the returned file is closed or
+    this process ends, however it ends): wait for one to be free (None after ``timeout``
+    seconds). A first run of many models would otherwise run all their compilers at once
+    (an -Og build of a large Hessian holds a gigabyte or more)."""
+    import fcntl
+    import time
+
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        for k in range(slots):
+            fh = open(os.path.join(folder, f".slot-{kind}-{k}"), "w")
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return fh
+            except OSError:
+                fh.close()
+        if deadline is not None and time.monotonic() > deadline:
+            return None
+        time.sleep(0.5)
+
+
+def _stage_slot(folder, niceness, held):
+    """The slot a stage of ``niceness`` needs (module notes), given the one ``held`` (kept
+    when of the same kind, else released): None for a stage that is not niced."""
+    kind = None if not niceness else "later" if niceness >= LATER else "quick"
+    if held is not None and getattr(held, "kind", None) == kind:
+        return held
+    if held is not None:
+        held.close()
+    if kind is None:
+        return None
+    fh = _slot(folder, 1 if kind == "later" else QUICK_SLOTS, kind)
+    fh.kind = kind
+    return fh
 
 
 def _nice(niceness):
@@ -77,8 +126,11 @@ def main(job_path):
         signal.signal(sig, _stop)
     proc, tmp = None, None
     try:
-        # the first stage's priority from the start: generating the C source is work too
-        _nice(job["stages"][0][2] if job["stages"] else 0)
+        # the first stage's priority and slot from the start: generating the C source (and
+        # eliminating subexpressions) is work too
+        first = job["stages"][0][2] if job["stages"] else 0
+        _nice(first)
+        slot = _stage_slot(os.path.dirname(job["lock"]), first, None)
         import casadi as ca
 
         gen = ca.CodeGenerator(os.path.basename(job["source"]), {"with_header": False})
@@ -93,6 +145,7 @@ def main(job_path):
         del gen
         for flags, library, niceness in job["stages"]:
             _nice(niceness)
+            slot = _stage_slot(os.path.dirname(library), niceness, slot)
             tmp = f"{library}.{os.getpid()}.tmp"
             proc = subprocess.Popen([job["cc"], *flags, job["source"], "-o", tmp],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

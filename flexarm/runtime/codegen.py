@@ -73,6 +73,8 @@ from pathlib import Path
 
 import casadi as ca
 
+from ._build_worker import LATER
+
 __all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "wait_for_builds",
            "vm_map",
            "Switching", "FLAGS", "PORTABLE_FLAGS", "FAST_FLAGS", "FAST_LIMIT", "QUICK_FLAGS"]
@@ -228,7 +230,7 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         if flags is not FLAGS and any(f is FLAGS for f, _ in accepted):
             # a hot Function: the plain flags first (a fraction of -O3's compile time, for
             # this run), its preferred flags niced for the runs after
-            stages = [next(x for x in accepted if x[0] is FLAGS) + (0,), (flags, lib, 15)]
+            stages = [next(x for x in accepted if x[0] is FLAGS) + (0,), (flags, lib, LATER)]
         if _take_lock(lock):
             try:
                 _spawn(name, serialized, cc, stages, lock, cse)
@@ -444,10 +446,10 @@ def _in_background(name, fun, serialized, options, stats, cc, functions, accepte
     flags, lib = accepted[0]
     quick = _library(name, functions, QUICK_FLAGS, cc)
     lock = lib.with_suffix(".lock")
-    # niced (10, then 15): the caller's solve on the VM (over every core) and a build ahead
-    # (the replay's ODE, needed for sure) keep their cores; the quick build takes what they
-    # leave, and helps a long solve
-    stages = [(flags, lib, 15)]
+    # niced (10, then LATER; build slots bound how many run at once): the caller's solve on
+    # the VM (over every core) and a build ahead (the replay's ODE, needed for sure) keep
+    # their cores; the quick build takes what they leave, and helps a long solve
+    stages = [(flags, lib, LATER)]
     if not quick.exists() and _accepts(cc, QUICK_FLAGS):
         stages.insert(0, (QUICK_FLAGS, quick, 10))
     lib.parent.mkdir(parents=True, exist_ok=True)
