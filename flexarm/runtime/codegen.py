@@ -49,8 +49,7 @@ session of its own would still take a core from the caller's solve.
 
 A Function needed later in the run (an optimisation's replay ODE) can be built ahead
 (``ahead=True``): a detached builder starts, the call returns at once, and the later call
-for it waits for that builder instead of compiling again (so does any call that finds a
-live builder holding the lock of the library it wants). A library is published under its
+for it waits for that builder instead of compiling again. A library is published under its
 name only when whole (an atomic rename after the compiler succeeded), so a builder that is
 killed leaves no library a later run could load; its lock names its process, and a later run
 that finds that process gone builds again. The builder outlives the caller (it is in its own
@@ -233,7 +232,7 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
             stages = [next(x for x in accepted if x[0] is FLAGS) + (0,), (flags, lib, LATER)]
         if _take_lock(lock):
             try:
-                _spawn(name, serialized, cc, stages, lock, cse)
+                _spawn(name, serialized, cc, stages, lock, cse, kind="ahead")
             except BaseException:
                 lock.unlink(missing_ok=True)
                 raise
@@ -271,15 +270,16 @@ def _eliminated(fun):
 
 
 def _await_builder(accepted):
-    """Wait while a live process holds the build lock of the first of the ``accepted``
+    """Wait while a live build ahead holds the build lock of the first of the ``accepted``
     (flags, library) pairs and none of their libraries exists: the first pair whose library
-    exists then, or None (no builder, or it ended without one)."""
+    exists then, or None (no such builder, or it ended without one). A background build's
+    (niced, perhaps waiting for a build slot) is not waited for: compiling here is quicker."""
     lock = accepted[0][1].with_suffix(".lock")
     while True:
         for flags, lib in accepted:
             if lib.exists():
                 return flags, lib
-        if not (lock.exists() and _holder(lock)):
+        if not (lock.exists() and _holder(lock, "ahead")):
             return None
         time.sleep(0.1)
 
@@ -410,11 +410,15 @@ def _alive(pid):
     return True
 
 
-def _holder(lock):
-    """Whether a live process holds ``lock`` (a file naming it)."""
+def _holder(lock, kind=None):
+    """Whether a live process holds ``lock`` (a file naming it, then what it builds for:
+    "ahead" for a build ahead), and with ``kind``, one of that kind."""
     try:
-        pid = int(lock.read_text().strip() or 0)
+        text = lock.read_text().split()
+        pid = int(text[0]) if text else 0
     except (OSError, ValueError):
+        return False
+    if kind is not None and text[1:2] != [kind]:
         return False
     return pid > 0 and _alive(pid)
 
@@ -471,7 +475,7 @@ def _in_background(name, fun, serialized, options, stats, cc, functions, accepte
     return Switching(fun, build, options=options)
 
 
-def _spawn(name, serialized, cc, stages, lock, cse=False):
+def _spawn(name, serialized, cc, stages, lock, cse=False, kind=None):
     """Start the detached builder of the ``serialized`` Functions (it generates their C source
     itself, off this process's time, after eliminating the first one's common subexpressions
     when ``cse``), its process's id written into ``lock``."""
@@ -485,7 +489,7 @@ def _spawn(name, serialized, cc, stages, lock, cse=False):
                             stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
     _BUILDERS.append(proc)
     tmp = lock.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(str(proc.pid))
+    tmp.write_text(f"{proc.pid} {kind}" if kind else str(proc.pid))
     os.replace(tmp, lock)
 
 
