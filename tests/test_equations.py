@@ -127,7 +127,7 @@ def test_compiled_and_symbolic_ode_agree_and_compilation_is_an_argument(arm, rng
         eq.ode(jacobian="broyden")
 
 
-def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bit(rng):
+def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bit(rng, cache):
     """The optimisation's per-point derivatives compiled (the plain flags: for this CPU,
     without contraction) equal the VM's to the bit, so its NLPs, whose IPOPT paths move with
     rounding, see the same numbers compiled or not (problem size decides). Oracle: the VM
@@ -135,15 +135,20 @@ def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bi
     rigid planar arm, whose derivatives (19k instructions for the Hessian) compile in
     seconds; with modes they take a minute or more (the spherical arm with one mode per
     field: 222 s for the Jacobian's register allocation), and the same held on four
-    bundled models, measured."""
-    from flexarm.runtime.codegen import compiler
+    bundled models, measured. In an empty cache of its own: its builders then wait for no
+    other model's in the build slots (the libraries built, compiled() is the plain one)."""
+    import time
+
+    from flexarm.runtime.codegen import Switching, cache_dir, compiler
 
     model = load_model("planar_rp", {"link2.modes.bending": 0})
     eq, p = model.equations, model.dynamics.parameter_values
-    from flexarm.runtime.codegen import Switching, wait_for_builds
-
     (jac_c, hess_c), (jac_v, hess_v) = eq.point_derivatives(True), eq.point_derivatives(False)
-    assert wait_for_builds(600)  # from an empty cache they are built in the background
+    deadline = time.monotonic() + 600  # from an empty cache they are built in the background
+    while list(cache_dir().glob("planar_rp_point_*.lock")) or any(
+            isinstance(f, Switching) and f.compiled() is None for f in (jac_c, hess_c)):
+        assert time.monotonic() < deadline, "the background builds did not end"
+        time.sleep(0.2)
     for f in (jac_c, hess_c):  # loaded from the cache, or switched to the built library
         assert (f.is_a("External") or (isinstance(f, Switching) and f.compiled() is not None)
                 ) == (compiler() is not None)
