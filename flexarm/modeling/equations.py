@@ -134,6 +134,10 @@ def _spd_solve(M, B):
     return _ldl_solve(_ldl(M), B)
 
 
+#: The ODE's inputs (x, tau, p) its compiled Jacobian companion differentiates.
+_ODE_DIFF_IN = [True, True, False]
+
+
 def _external_options(diff_in, jacobian):
     """The options of a compiled product's external: its Jacobian by forward differences, or
     from the companion compiled beside it for the inputs ``diff_in``."""
@@ -434,17 +438,16 @@ class Equations:
             return
         if ("ode", jacobian) not in self._products:
             fun, companions = self._ode_function(jacobian)
-            compile_function(fun, companions, _external_options([True, True, False], jacobian),
+            compile_function(fun, companions, _external_options(_ODE_DIFF_IN, jacobian),
                              fast=True, ahead=True)
         if ("energy", True) not in self._products:
             compile_function(self.parametric["energy"], ahead=True)
 
     def _compiled_ode(self, jacobian):
         if compiler() is None:  # on CasADi's VM one SX Function is faster than the pieces
-            return self._compile("ode", self.parametric["ode"], (), [True, True, False],
-                                 jacobian)
+            return self._compile("ode", self.parametric["ode"], (), _ODE_DIFF_IN, jacobian)
         fun, companions = self._ode_function(jacobian)
-        return self._compile("ode", fun, companions, [True, True, False], jacobian)
+        return self._compile("ode", fun, companions, _ODE_DIFF_IN, jacobian)
 
     def _ode_function(self, jacobian):
         """The compiled ODE's composed Function and its Jacobian companions."""

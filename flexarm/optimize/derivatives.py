@@ -58,9 +58,8 @@ def pointwise_derivatives(opti, heavy):
         scale = np.tile(b.scale, K)
         mu = ca.reshape(scale * lam_g[rows.tolist()], n, K)
         # on the VM (no compiler, or too few points to compile) over every core
-        spread = (lambda f: vm_map(f, K)) if _on_vm(jac_pt) else (lambda f: f.map(K))
-        Js = spread(jac_pt)(b.Z, p)
-        Hs = spread(hess_pt)(b.Z, mu, p)
+        Js = vm_map(jac_pt, K)(b.Z, p)
+        Hs = vm_map(hess_pt, K)(b.Z, mu, p)
         Jb = ca.diagcat(*ca.horzsplit(Js, nz))
         Hb = ca.diagcat(*ca.horzsplit(Hs, nz))
         jac_rows.append(_select(rows, ng).T @ (ca.diag(ca.DM(scale)) @ (Jb @ E)))
@@ -71,11 +70,6 @@ def pointwise_derivatives(opti, heavy):
     return {"jac_g": ca.Function("jac_g", [x, p], [g, J], ["x", "p"], ["g", "jac_g_x"]),
             "hess_lag": ca.Function("hess_lag", [x, p, lam_f, lam_g], [H],
                                     ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])}
-
-
-def _on_vm(fun):
-    """Whether ``fun`` is an SX Function (CasADi's VM), not a compiled or switching one."""
-    return fun.is_a("SXFunction")
 
 
 def _select(rows, n):

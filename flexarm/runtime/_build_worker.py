@@ -77,19 +77,21 @@ def _slot(folder, slots=1, kind="later", timeout=None):
         time.sleep(0.5)
 
 
-def _stage_slot(folder, niceness, held):
-    """The slot a stage of ``niceness`` needs (module notes), given the one ``held`` (kept
-    when of the same kind, else released): None for a stage that is not niced."""
-    kind = None if not niceness else "later" if niceness >= LATER else "quick"
-    if held is not None and getattr(held, "kind", None) == kind:
+def _slot_kind(niceness):
+    """The build slot a stage of ``niceness`` takes (module notes): "later", "quick", or None
+    for a stage that is not niced (a build ahead, needed now)."""
+    return None if not niceness else "later" if niceness >= LATER else "quick"
+
+
+def _stage_slot(folder, kind, held):
+    """``(kind, slot file)`` for a stage that needs a slot of ``kind``, given the ``held``
+    one, also ``(kind, file)``: kept when of that kind, else released first."""
+    if held[0] == kind:
         return held
-    if held is not None:
-        held.close()
-    if kind is None:
-        return None
-    fh = _slot(folder, 1 if kind == "later" else QUICK_SLOTS, kind)
-    fh.kind = kind
-    return fh
+    if held[1] is not None:
+        held[1].close()
+    return kind, (None if kind is None else
+                  _slot(folder, 1 if kind == "later" else QUICK_SLOTS, kind))
 
 
 def _nice(niceness):
@@ -130,7 +132,7 @@ def main(job_path):
         # eliminating subexpressions) is work too
         first = job["stages"][0][2] if job["stages"] else 0
         _nice(first)
-        slot = _stage_slot(os.path.dirname(job["lock"]), first, None)
+        slot = _stage_slot(os.path.dirname(job["lock"]), _slot_kind(first), (None, None))
         import casadi as ca
 
         gen = ca.CodeGenerator(os.path.basename(job["source"]), {"with_header": False})
@@ -145,7 +147,7 @@ def main(job_path):
         del gen
         for flags, library, niceness in job["stages"]:
             _nice(niceness)
-            slot = _stage_slot(os.path.dirname(library), niceness, slot)
+            slot = _stage_slot(os.path.dirname(library), _slot_kind(niceness), slot)
             tmp = f"{library}.{os.getpid()}.tmp"
             proc = subprocess.Popen([job["cc"], *flags, job["source"], "-o", tmp],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -525,22 +525,24 @@ class _Build:
 
 
 def vm_map(fun, n):
-    """``n`` evaluations of ``fun`` on CasADi's virtual machine, spread over this process's
-    cores (CasADi's ``"thread"`` map: each point on its own, so the values are the serial
-    map's to the bit); serial on one core.
+    """``n`` evaluations of ``fun``: on CasADi's virtual machine (an SX Function) spread over
+    this process's cores (CasADi's ``"thread"`` map: each point on its own, so the values are
+    the serial map's to the bit); serial on one core, and for any other Function (a compiled
+    library, or a :class:`Switching` one, whose ``map`` spreads its own VM Function).
 
     Parameters
     ----------
     fun : casadi.Function
-        A Function on the VM (an SX Function).
     n : int
         The number of evaluations (points).
 
     Returns
     -------
     casadi.Function
-        ``fun.map(n)``, threaded over the cores.
+        ``fun.map(n)``, threaded over the cores on the VM.
     """
+    if not fun.is_a("SXFunction"):
+        return fun.map(n)
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # no affinity on this platform
