@@ -64,9 +64,9 @@ def main(argv=None):
     for k, r in runs.items():
         s = r.summary()
         table.append(f"| {k} | {r.status} | {r.wall_s:.3f} | {r.stats['nsteps']} | "
-                     f"{1e3 * s['peak_tip']['u']:.3f} | {1e3 * s['peak_tip']['v']:.3f} | "
-                     f"{1e3 * s['peak_tip']['phi']:.4f} | {1e3 * s['final_tip']['u']:.4f} | "
-                     f"{1e3 * s['final_tip']['v']:.4f} | {1e3 * s['final_tip']['phi']:.4g} |")
+                     f"{1e3 * s['peak_tip_u_m']:.3f} | {1e3 * s['peak_tip_v_m']:.3f} | "
+                     f"{1e3 * s['peak_tip_phi_rad']:.4f} | {1e3 * s['final_tip_u_m']:.4f} | "
+                     f"{1e3 * s['final_tip_v_m']:.4f} | {1e3 * s['final_tip_phi_rad']:.4g} |")
     header = ("# The paper's section 5, reproduced\n\nLQI (eq. 32) designed on the linearised rigid "
               "model at the target, applied to the full nonlinear flexible model; PTP (0, 0, 0.2 m) "
               f"-> (90 deg, 60 deg, 0.6 m) in 5 s, {args.integrator.upper()} at rtol 1e-6, atol 1e-8. "

@@ -35,3 +35,21 @@ def test_every_python_block_of_the_readme_runs(tmp_path):
     assert namespace["res"].status == "ok" and namespace["traj"].iterations > 0
     assert namespace["check"].status in ("ok", "failed")
     assert [row["status"] for row in namespace["rows"]] == ["ok"] * 4
+
+
+def test_the_main_job_runs_and_every_statement_of_the_paper_holds(tmp_path):
+    """The README's first command runs scripts/reproduce_paper.py (run.py main): it writes
+    its figures and report and exits 0 only when every checked statement of the paper's
+    section 5 holds (1 when one does not, 2 for bad input). Without the animations, which
+    only take time."""
+    import subprocess
+    import sys
+
+    script = README.parent / "scripts" / "reproduce_paper.py"
+    done = subprocess.run([sys.executable, str(script), "--out", str(tmp_path),
+                           "--no-animation"], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, (done.stdout[-1500:], done.stderr[-1500:])
+    report = (tmp_path / "report.md").read_text()
+    assert "| centred | ok |" in report and "| offset | ok |" in report
+    for name in ("tip_both.png", "joints.png", "centred.npz", "offset.npz"):
+        assert (tmp_path / name).exists(), name
