@@ -165,6 +165,48 @@ def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bi
     assert np.array_equal(H_c, H_v) and np.abs(H_v).max() > 0
 
 
+def test_the_per_point_derivatives_are_the_residuals(arm, rng):
+    """The per-point Jacobian and Hessian the optimisation gives IPOPT, built from the virtual
+    power mu' r (equations module notes), against two independent oracles of the implicit
+    residual r = M qdd - rhs (M the symbolic Hessian of T): CasADi's own Jacobian of r and
+    Hessian of mu' r, equal to 1e-12 of the largest entry (two exact formulas, no solve: the
+    difference is rounding, measured 2e-16), and central differences of r and of J' mu,
+    step 1e-6, within 1e-7 of the largest entry (truncation h^2 f''' ~ 1e-12, rounding
+    eps |f| / h ~ 1e-10). On the paper's arm with its offset payload (every mode, bending and
+    torsion coupled, damped), at three random points."""
+    import casadi as ca
+
+    eq, p = arm.equations, arm.dynamics.parameter_values
+    n, nj = arm.nq, arm.ntau
+    jac, hess = eq.point_derivatives(compiled=False)
+    s = eq.symbols
+    z = ca.vertcat(s["q"], s["qd"], s["qdd"], s["tau"])
+    mu = ca.SX.sym("mu", n)
+    r = eq.parametric["implicit"](s["q"], s["qd"], s["qdd"], s["tau"], s["p"])
+    J_oracle = ca.Function("J", [z, s["p"]], [ca.jacobian(r, z)])
+    H_oracle = ca.Function("H", [z, mu, s["p"]], [ca.hessian(ca.dot(mu, r), z)[0]])
+    Jt_mu = ca.Function("Jt_mu", [z, mu, s["p"]], [ca.jacobian(r, z).T @ mu])
+    plain = eq.implicit(compiled=False)
+    h = 1e-6
+    for _ in range(3):
+        x, u = random_state(arm, rng)
+        zv = np.concatenate([x, rng.uniform(-50.0, 50.0, n), u])
+        m = rng.normal(size=n)
+        J, H = np.array(jac(zv, p)), np.array(hess(zv, m, p))
+        assert J.shape == (n, 3 * n + nj) and H.shape == (3 * n + nj, 3 * n + nj)
+        assert np.abs(J - np.array(J_oracle(zv, p))).max() <= 1e-12 * np.abs(J).max()
+        assert np.abs(H - np.array(H_oracle(zv, m, p))).max() <= 1e-12 * np.abs(H).max()
+
+        def g(v):
+            return np.array(plain(v[:n], v[n:2 * n], v[2 * n:3 * n], v[3 * n:], p)).ravel()
+        E = np.eye(zv.size)
+        J_fd = np.column_stack([(g(zv + h * e) - g(zv - h * e)) / (2 * h) for e in E])
+        H_fd = np.column_stack([(np.array(Jt_mu(zv + h * e, m, p)) - np.array(
+            Jt_mu(zv - h * e, m, p))).ravel() / (2 * h) for e in E])
+        assert np.abs(J - J_fd).max() < 1e-7 * np.abs(J).max()
+        assert np.abs(H - H_fd).max() < 1e-7 * np.abs(H).max()
+
+
 def test_models_of_one_structure_share_their_equations(arm):
     """equations_for keys the derivation on the structure (the file with its values blanked):
     a changed payload, two loads of the same file and a changed modulus share one Equations

@@ -100,7 +100,7 @@ def test_a_background_build_switches_to_the_library_with_the_same_values(cache):
     mapped = out.map(7)
     assert isinstance(mapped, codegen.Switching)
     assert np.array_equal(np.array(mapped(X)), ref)
-    assert codegen.wait_for_builds(300)
+    assert codegen.wait_for_builds(300, cache)
     assert np.array_equal(np.array(mapped(X)), ref)
     assert mapped.compiled() is not None and mapped.compiled().name().startswith("map")
     stats = {}
@@ -160,14 +160,14 @@ def test_a_killed_builder_leaves_no_library_and_the_next_run_builds_again(
     (lock,) = cache.glob("*.lock")
     pid = int(lock.read_text())
     os.killpg(pid, signal.SIGKILL)  # the builder leads its own session: it and its compiler
-    assert codegen.wait_for_builds(60)
+    assert codegen.wait_for_builds(60, cache)
     assert not list(cache.glob("*.so"))  # half a library exists only under a temporary name
     assert list(cache.glob("*.tmp"))
     assert out.compiled() is None and np.array_equal(np.array(out.map(5)(X)), ref)
     monkeypatch.delenv("FLEXARM_TEST_HANG")
     again = codegen.compile_function(fun, background=True)  # the stale lock is replaced
     assert isinstance(again, codegen.Switching)
-    assert codegen.wait_for_builds(300)
+    assert codegen.wait_for_builds(300, cache)
     assert not lock.exists()
     libraries = list(cache.glob("*.so"))
     assert len(libraries) == 2  # -O0 and the plain flags
@@ -195,7 +195,7 @@ def test_a_terminated_builder_ends_its_compiler_and_removes_its_files(
     compiler_pid = int(started.read_text())
     (lock,) = cache.glob("*.lock")
     os.kill(int(lock.read_text()), signal.SIGTERM)
-    assert codegen.wait_for_builds(60)
+    assert codegen.wait_for_builds(60, cache)
     with pytest.raises(ProcessLookupError):
         os.kill(compiler_pid, 0)
     assert sorted(p.name for p in cache.iterdir() if not p.name.startswith(".slot-")) == []
@@ -236,7 +236,7 @@ def test_a_library_built_with_common_subexpressions_eliminated_equals_the_vm_to_
     out = codegen.compile_function(fun, background=True, cse=True)
     if not HAVE_CC:
         return
-    assert codegen.wait_for_builds(300)
+    assert codegen.wait_for_builds(300, cache)
     lib = codegen.compile_function(fun, background=True, cse=True)
     assert lib.is_a("External")
     assert np.array_equal(np.array(lib.map(6)(X)), np.array(fun.map(6)(X)))
@@ -283,7 +283,7 @@ def test_a_hot_function_built_ahead_is_there_with_the_plain_flags_first(cache):
     first = codegen.compile_function(fun, stats=stats, fast=True)
     assert stats["cached"] and first.is_a("External")
     assert np.allclose(np.array(first.map(5)(X)), np.array(fun.map(5)(X)), rtol=1e-14)
-    assert codegen.wait_for_builds(300)
+    assert codegen.wait_for_builds(300, cache)
     again = {}
     codegen.compile_function(fun, stats=again, fast=True)
     assert "-O3" in again["flags"]

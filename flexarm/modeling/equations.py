@@ -28,9 +28,19 @@ rotation rates, bodies, drives; ``flexarm.modeling.energies.Energies.kinetic_ter
 M = sum A_k^T W_k A_k with A_k = df_k/dqd. It equals the Hessian of T to rounding in about
 half its operations. The implicit residual (IDAS and the direct-collocation NLPs), the
 linearisations the controllers are designed on (outputs included), ``explicit`` and
-``mass_matrix`` keep the Hessian: the collocation's per-point derivatives are no smaller
-when assembled, and IPOPT's path on the robust designs moves with rounding, so those NLPs
-and the designed gains stay the same to the bit.
+``mass_matrix`` keep the Hessian.
+
+The collocation's per-point derivatives (``point_derivatives``: IPOPT's Jacobian and
+Hessian of the residual at each point) are differentiated from the virtual power mu' r, one
+scalar written with the same kinetic terms: with f_k(q, v) = A_k(q) v,
+
+    mu' M qdd = sum f_k(q, mu)' W_k f_k(q, qdd),
+    mu' h = sum D_q[f_k(q, qd)' W_k f_k(q, mu)] qd - D_q[T_k] mu
+
+(directional derivatives, forward sweeps), its common subexpressions eliminated before it is
+differentiated. Its Hessian is that of mu' (M qdd - rhs), and the gradient in mu, r, gives
+the Jacobian, both to rounding in about half the operations: half the VM time of a first
+optimisation, and half the compiler's.
 
 The compiled ODE is composed of pieces rather than compiled as one expression: the kinetic
 terms in contiguous groups of at most about :data:`PIECE_LIMIT` instructions, each giving
@@ -626,6 +636,20 @@ class Equations:
                            [xdot, ca.jacobian(xdot, x), ca.jacobian(xdot, tau)],
                            ["x", "tau", "p"], ["xdot", "A", "B"])
 
+    def _virtual_power(self, mu):
+        """mu' r, r = M qdd + h + dV/dq - Q the implicit residual, one scalar of the
+        kinetic terms' velocities at qd, mu and qdd (module notes)."""
+        s = self.symbols
+        q, qd = s["q"], s["qd"]
+        Q, dV = self._forces
+        power = ca.dot(mu, dV - Q)
+        for f, W, _ in self._kinetic_terms:
+            at_mu = ca.substitute(f, qd, mu)
+            power += (ca.dot(at_mu, W @ ca.substitute(f, qd, s["qdd"]))
+                      + ca.jtimes(ca.dot(f, W @ at_mu), q, qd)
+                      - ca.jtimes(0.5 * ca.dot(f, W @ f), q, mu))
+        return power
+
     def point_derivatives(self, compiled=True):
         """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit residual r,
         z = (q, qd, qdd, tau) (the optimisation's collocation points). Compiled once per
@@ -645,12 +669,13 @@ class Equations:
     def _point_derivatives(self, compiled):
         s = self.symbols
         z = ca.vertcat(s["q"], s["qd"], s["qdd"], s["tau"])
-        r = self.parametric["implicit"](s["q"], s["qd"], s["qdd"], s["tau"], s["p"])
         mu = ca.SX.sym("mu", self.nq)
-        H = ca.hessian(ca.dot(mu, r), z)[0]
-        # without common-subexpression elimination: on the VM it saves less than it costs
-        # (seconds on the Hessian, every run); the compiled libraries have it, done by their
-        # builders (the same values to the bit)
+        # both from the virtual power mu' r (module notes), its common subexpressions
+        # eliminated before differentiating: about half the operations of differentiating
+        # mu' (M qdd - rhs), equal to rounding; its gradient in mu is the residual r
+        power = ca.cse(self._virtual_power(mu))
+        r = ca.cse(ca.gradient(power, mu))
+        H = ca.hessian(power, z)[0]
         jac = ca.Function(f"{self.name}_point_jac", [z, s["p"]], [ca.jacobian(r, z)],
                           ["z", "p"], ["J"])
         hess = ca.Function(f"{self.name}_point_hess", [z, mu, s["p"]],

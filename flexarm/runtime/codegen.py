@@ -369,36 +369,42 @@ def _compile(name, fun, companions, options, stats, cc, flags, lib):
 
 # ---------------------------------------------------------------- background builds
 _WORKER = Path(__file__).with_name("_build_worker.py")
-_BUILDERS = []  # this process's builder processes (subprocess.Popen)
+_BUILDERS = []  # this process's builders: (subprocess.Popen, the cache folder they build into)
 
 
-def wait_for_builds(timeout=None):
-    """Wait for the background builders this process started (``background=True``).
+def wait_for_builds(timeout=None, folder=None):
+    """Wait for the background builders this process started (``background=True`` or
+    ``ahead=True``).
 
     Parameters
     ----------
     timeout : float, optional
         Seconds to wait at most, in all.
+    folder : path-like, optional
+        Only the builders into this cache folder (default: every one).
 
     Returns
     -------
     bool
-        True when none is running any more.
+        True when none of them is running any more.
     """
     deadline = None if timeout is None else time.monotonic() + timeout
-    for proc in list(_BUILDERS):
+    for entry in list(_BUILDERS):
+        proc, into = entry
+        if folder is not None and Path(into) != Path(folder):
+            continue
         left = None if deadline is None else max(0.0, deadline - time.monotonic())
         try:
             proc.wait(left)
         except subprocess.TimeoutExpired:
             return False
-        _BUILDERS.remove(proc)
+        _BUILDERS.remove(entry)
     return True
 
 
 def _alive(pid):
     """Whether process ``pid`` runs (one of this process's builders: not yet ended)."""
-    for proc in _BUILDERS:
+    for proc, _ in _BUILDERS:
         if proc.pid == pid:
             return proc.poll() is None
     try:
@@ -487,7 +493,7 @@ def _spawn(name, serialized, cc, stages, lock, cse=False, kind=None):
     proc = subprocess.Popen([sys.executable, "-I", str(_WORKER), str(job)],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
-    _BUILDERS.append(proc)
+    _BUILDERS.append((proc, lock.parent))
     tmp = lock.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(f"{proc.pid} {kind}" if kind else str(proc.pid))
     os.replace(tmp, lock)
