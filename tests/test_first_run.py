@@ -312,3 +312,25 @@ def test_builds_for_the_next_runs_take_the_caches_one_slot_in_turn(tmp_path):
     fh = _build_worker._slot(str(tmp_path), timeout=5.0)
     assert fh is not None
     fh.close()
+
+
+def test_a_quick_compile_loads_its_o0_library_at_once_and_the_plain_one_later(cache):
+    """compile_function(quick=True) from an empty cache compiles at -O0 before it returns
+    (a loaded library, not the VM) and leaves the plain build to a detached builder; the
+    next call loads the plain library. Oracle: the VM Function's values, to the bit in both
+    (no contraction at either level), and the flags each call reports."""
+    fun = _fun("quick_now")
+    X = np.random.default_rng(5).normal(size=(3, 6))
+    ref = np.array(fun.map(6)(X))
+    stats = {}
+    now = codegen.compile_function(fun, stats=stats, quick=True)
+    if not HAVE_CC:
+        assert now is fun
+        return
+    assert now.is_a("External") and stats["flags"] == " ".join(codegen.QUICK_FLAGS)
+    assert np.array_equal(np.array(now.map(6)(X)), ref)
+    assert codegen.wait_for_builds(300, cache)
+    later = {}
+    plain = codegen.compile_function(fun, stats=later, quick=True)
+    assert plain.is_a("External") and later["cached"] and "-Og" in later["flags"]
+    assert np.array_equal(np.array(plain.map(6)(X)), ref)

@@ -47,6 +47,11 @@ VM, would not win back; the values are the same to the bit). The builders are ni
 is their session: Linux's autogroups weigh each session as a whole, so a niced process in a
 session of its own would still take a core from the caller's solve.
 
+A Function needed compiled at once (an identification's per-point Jacobian, whose plain
+build spends a minute in gcc's register allocation) can be asked ``quick=True``: it is
+compiled here with :data:`QUICK_FLAGS` and its plain build left to a detached builder, as
+above, for the next runs.
+
 A Function needed later in the run (an optimisation's replay ODE) can be built ahead
 (``ahead=True``): a detached builder starts, the call returns at once, and the later call
 for it waits for that builder instead of compiling again. A library is published under its
@@ -142,7 +147,7 @@ def largest_piece(funs):
 
 
 def compile_function(fun, companions=(), options=None, stats=None, fast=False,
-                     background=False, cse=False, ahead=False):
+                     background=False, cse=False, ahead=False, quick=False):
     """Return ``fun`` compiled to C, loaded once as a CasADi external, or ``fun`` itself.
 
     Parameters
@@ -180,6 +185,12 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         build here would use first and return None at once (a Function needed later, e.g.
         a replay's ODE while an optimisation runs). A later call for the same Function, in
         any process, waits for that builder rather than compiling it again.
+    quick : bool
+        When no library of ``fun`` with the plain flags is cached, compile it here with
+        :data:`QUICK_FLAGS` (``-O0``: seconds where the plain flags' register allocation
+        can take a minute on long straight-line code, for code a few times slower) and
+        leave the plain build to a detached builder for the next runs, as ``background``
+        does. For a Function needed compiled at once. Not with ``fast``.
 
     Returns
     -------
@@ -239,7 +250,16 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
             _say(f"ahead-{lib.name}", f"compiling {name} to C in the background for later "
                                       f"(cached in {lib.parent}).")
         return None
-    if background and not fast:
+    if quick and not fast:
+        now = _library(name, functions, QUICK_FLAGS, cc)
+        if not now.exists() and _accepts(cc, QUICK_FLAGS):
+            with _CASADI:
+                source = _eliminated(fun) if cse else fun
+            try:
+                _compile(name, source, companions, options, stats, cc, QUICK_FLAGS, now)
+            except _CompilerFailed:  # the builder tries the plain flags; the VM meanwhile
+                pass
+    if (background or quick) and not fast:
         return _in_background(name, fun, serialized, options, stats, cc, functions, accepted,
                               cse)
     built = _await_builder(accepted)  # another process (or a build ahead) is building it
