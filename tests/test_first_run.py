@@ -217,6 +217,7 @@ def test_a_build_ahead_returns_at_once_and_a_later_call_loads_its_library(cache)
     lib = codegen.compile_function(fun, stats=stats)
     assert lib.is_a("External") and stats["cached"] and stats["compile_s"] == 0.0
     assert np.array_equal(np.array(lib.map(4)(X)), np.array(fun.map(4)(X)))
+    assert codegen.wait_for_builds(60, cache)  # it publishes its library, then ends
     assert not list(codegen.cache_dir().glob("*.lock"))
     assert codegen.compile_function(fun, ahead=True).is_a("External")  # cached: loaded
 
