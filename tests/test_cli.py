@@ -75,11 +75,11 @@ SMALL = ("--set", "link3.modes.bending=1", "--set", "link3.modes.torsion=1")
 
 @pytest.mark.slow
 def test_cli_optimize_json_files_and_exit_status(tmp_path):
-    """The paper's PTP on a one-mode arm, coarse grid (N = 6, 1 s): the JSON contract, the
+    """The paper's PTP on a one-mode arm, coarse grid (N = 10, 1 s): the JSON contract, the
     files, and an exit status that follows the verdict. The coarse replay disagrees with the
-    NLP (the tip's error is most of its peak), so the result must not stand: best_iterate.npz,
+    NLP (the tip's error is a fifth of its peak, verify's tolerance a tenth), so the result must not stand: best_iterate.npz,
     marked so, and no trajectory.npz."""
-    out = run("optimize", *SMALL, "--T", "1.0", "--N", "6", "--out", str(tmp_path), "--json")
+    out = run("optimize", *SMALL, "--T", "1.0", "--N", "10", "--out", str(tmp_path), "--json")
     assert "Traceback" not in out.stderr
     data = json.loads(out.stdout)
     for key in ("status", "T", "solve_s", "nlp_iterations", "residual_tip", "lqi_residual_tip"):
@@ -95,7 +95,7 @@ def test_cli_optimize_json_files_and_exit_status(tmp_path):
     for name in ("tip.png", "residual.png", "joints.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["parameters"][0]["name"] == "spherical_rrp" and summary["N"] == 6
+    assert summary["parameters"][0]["name"] == "spherical_rrp" and summary["N"] == 10
     assert "| LQI step |" in (tmp_path / "comparison.md").read_text()
 
 
@@ -103,7 +103,7 @@ def test_cli_optimize_json_files_and_exit_status(tmp_path):
 def test_cli_optimize_offset_from_the_centred_solution(tmp_path):
     """--warm-start payload.offset=[0,0,0] solves the centred problem first and starts the
     offset one from it; the summary says so and the run completes with the JSON contract."""
-    out = run("optimize", *SMALL, "--T", "1.0", "--N", "8", "--offset", "0", "-0.05", "0",
+    out = run("optimize", *SMALL, "--T", "1.0", "--N", "10", "--offset", "0", "-0.05", "0",
               "--warm-start", "payload.offset=[0,0,0]", "--out", str(tmp_path), "--json")
     assert "Traceback" not in out.stderr
     data = json.loads(out.stdout)
