@@ -77,8 +77,8 @@ SMALL = ("--set", "link3.modes.bending=1", "--set", "link3.modes.torsion=1")
 def test_cli_optimize_json_files_and_exit_status(tmp_path):
     """The paper's PTP on a one-mode arm, coarse grid (N = 10, 1 s): the JSON contract, the
     files, and an exit status that follows the verdict. The coarse replay disagrees with the
-    NLP (the tip's error is a fifth of its peak, verify's tolerance a tenth), so the result must not stand: best_iterate.npz,
-    marked so, and no trajectory.npz."""
+    NLP (the tip's error is a fifth of its peak, verify's tolerance a tenth), so the result
+    must not stand: best_iterate.npz, marked so, and no trajectory.npz."""
     out = run("optimize", *SMALL, "--T", "1.0", "--N", "10", "--out", str(tmp_path), "--json")
     assert "Traceback" not in out.stderr
     data = json.loads(out.stdout)
