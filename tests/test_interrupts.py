@@ -293,7 +293,7 @@ def test_optimisation_saves_the_solve_before_the_replay_and_never_mixes_runs(tmp
 
     monkeypatch.setattr(op, "verify", failing)
     result = op.run_optimal_ptp(overrides={"link3.modes.bending": 1, "link3.modes.torsion": 1},
-                                T=1.0, N=6, limits=Limits(tau=(60.0, 60.0, 80.0)),
+                                T=1.0, N=10, limits=Limits(tau=(60.0, 60.0, 80.0)),
                                 objective=Objective(effort=1.0, vibration=0.0), out=tmp_path)
     assert result.summary["status"] == "replay_failed" and "CV_TOO_MUCH_WORK" in \
         result.summary["message"]
