@@ -272,19 +272,20 @@ OFFSETS = ([0.0, 0.0, 0.0], [-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [-0.05, 0.0
 
 
 @pytest.mark.slow
-def test_five_payload_offsets_of_the_paper_arm_converge_from_the_default_guess():
+@pytest.mark.parametrize("offset", OFFSETS, ids=lambda o: f"{o[0]:+.2f},{o[1]:+.2f}")
+def test_five_payload_offsets_of_the_paper_arm_converge_from_the_default_guess(offset):
     """The paper's arm (every mode of its model file) on its controller file's manoeuvre at
     the default N = 100 and T = 1.5 s, its payload at the centre and the four corners of a
     0.1 m box: each converges from the default guess at the first attempt and its replay
-    agrees with the NLP within verify's default tolerance."""
+    agrees with the NLP within verify's default tolerance (one test per offset, so that the
+    suite's workers share them)."""
     model, _, spec = build_ptp("spherical_rrp", "lqi_paper")
-    for offset in OFFSETS:
-        arm = model.with_overrides({"payload.offset": offset})
-        traj = optimize_ptp(arm, spec["start"], spec["target"], T=1.5, N=100)
-        assert traj.status == "ok", (offset, traj.message)
-        assert len(traj.attempts) == 1, (offset, traj.attempts)
-        check = verify(arm, traj)
-        assert check.status == "ok", (offset, check.message)
+    arm = model.with_overrides({"payload.offset": offset})
+    traj = optimize_ptp(arm, spec["start"], spec["target"], T=1.5, N=100)
+    assert traj.status == "ok", (offset, traj.message)
+    assert len(traj.attempts) == 1, (offset, traj.attempts)
+    check = verify(arm, traj)
+    assert check.status == "ok", (offset, check.message)
 
 
 def test_a_failure_says_why_where_and_what_was_tried(written, tmp_path):
