@@ -28,6 +28,19 @@ def random_state(model, rng):
     return np.concatenate([q, rng.uniform(-1.0, 1.0, n)]), rng.uniform(-10.0, 10.0, nj)
 
 
+def central_differences(f, z, h):
+    """The Jacobian of f at z by central differences of step h, column by column."""
+    return np.column_stack([(np.ravel(f(z + h * e)) - np.ravel(f(z - h * e))) / (2 * h)
+                            for e in np.eye(z.size)])
+
+
+def residual(model):
+    """The symbolic implicit residual r(z), z = (q, qd, qdd, tau), at the model's values."""
+    plain, p, n = model.equations.implicit(compiled=False), model.dynamics.parameter_values, \
+        model.nq
+    return lambda z: np.array(plain(z[:n], z[n:2 * n], z[2 * n:3 * n], z[3 * n:], p)).ravel()
+
+
 def accurate_ode(model):
     """xdot from M and rhs solved by numpy's pivoted LU (M is ill-conditioned: joint inertias
     of kg m^2 beside modal masses of grams, so the symbolic solve's rounding, about 1e-8
@@ -60,8 +73,7 @@ def test_exact_jacobian_equals_central_differences(arm, compiled, rng):
     A, B = (np.array(v) for v in arm.equations.jacobian(compiled)(
         x, u, arm.dynamics.parameter_values))
     h = 1e-5
-    A_fd = np.column_stack([(f(x + h * e, u) - f(x - h * e, u)) / (2 * h)
-                            for e in np.eye(x.size)])
+    A_fd = central_differences(lambda xv: f(xv, u), x, h)
     scale = np.abs(A_fd).max()
     assert np.abs(A - A_fd).max() < 1e-7 * scale
     s, eps = 1e3, np.finfo(float).eps
@@ -92,12 +104,7 @@ def test_implicit_jacobian_equals_central_differences(arm, rng):
     zs = ca.MX.sym("z", z.size)
     r = res(zs[:n], zs[n:2 * n], zs[2 * n:3 * n], zs[3 * n:], p)
     J = np.array(ca.Function("J", [zs], [ca.jacobian(r, zs)])(z))
-    plain = eq.implicit(compiled=False)
-
-    def g(zv):
-        return np.array(plain(zv[:n], zv[n:2 * n], zv[2 * n:3 * n], zv[3 * n:], p)).ravel()
-    h = 1e-6
-    J_fd = np.column_stack([(g(z + h * e) - g(z - h * e)) / (2 * h) for e in np.eye(z.size)])
+    J_fd = central_differences(residual(arm), z, 1e-6)
     assert J.shape == (n, 3 * n + nj)
     assert np.abs(J - J_fd).max() < 1e-8 * np.abs(J_fd).max()
 
@@ -186,8 +193,7 @@ def test_the_per_point_derivatives_are_the_residuals(arm, rng):
     J_oracle = ca.Function("J", [z, s["p"]], [ca.jacobian(r, z)])
     H_oracle = ca.Function("H", [z, mu, s["p"]], [ca.hessian(ca.dot(mu, r), z)[0]])
     Jt_mu = ca.Function("Jt_mu", [z, mu, s["p"]], [ca.jacobian(r, z).T @ mu])
-    plain = eq.implicit(compiled=False)
-    h = 1e-6
+    g, h = residual(arm), 1e-6
     for _ in range(3):
         x, u = random_state(arm, rng)
         zv = np.concatenate([x, rng.uniform(-50.0, 50.0, n), u])
@@ -196,13 +202,8 @@ def test_the_per_point_derivatives_are_the_residuals(arm, rng):
         assert J.shape == (n, 3 * n + nj) and H.shape == (3 * n + nj, 3 * n + nj)
         assert np.abs(J - np.array(J_oracle(zv, p))).max() <= 1e-12 * np.abs(J).max()
         assert np.abs(H - np.array(H_oracle(zv, m, p))).max() <= 1e-12 * np.abs(H).max()
-
-        def g(v):
-            return np.array(plain(v[:n], v[n:2 * n], v[2 * n:3 * n], v[3 * n:], p)).ravel()
-        E = np.eye(zv.size)
-        J_fd = np.column_stack([(g(zv + h * e) - g(zv - h * e)) / (2 * h) for e in E])
-        H_fd = np.column_stack([(np.array(Jt_mu(zv + h * e, m, p)) - np.array(
-            Jt_mu(zv - h * e, m, p))).ravel() / (2 * h) for e in E])
+        J_fd = central_differences(g, zv, h)
+        H_fd = central_differences(lambda v: np.array(Jt_mu(v, m, p)), zv, h)
         assert np.abs(J - J_fd).max() < 1e-7 * np.abs(J).max()
         assert np.abs(H - H_fd).max() < 1e-7 * np.abs(H).max()
 
