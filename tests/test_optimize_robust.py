@@ -241,8 +241,8 @@ def test_minimum_time_with_a_residual_bound_is_minimal():
     fast = optimize_ptp(model, START, TARGET, T=None, N=10, limits=limits, objective=obj)
     assert fast.status == "ok", fast.message
     # one attempt each (the ladder's rungs are tested elsewhere; on the infeasible horizon
-    # they would add five more attempts, 35 s): 300 iterations without a feasible point
-    # against 12 to the optimum 6 % later
+    # they would add five more attempts): no feasible point in 300 iterations 3 % shorter,
+    # the optimum within them 3 % longer
     kw = dict(N=10, limits=limits, objective=Objective(effort=1.0, vibration=0.0, smoothness=0.0),
               ipopt_options={"ipopt.max_iter": 300}, ladder=False)
     assert optimize_ptp(model, START, TARGET, T=0.97 * fast.T, **kw).status == "not_converged"

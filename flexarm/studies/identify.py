@@ -566,9 +566,9 @@ def _point_functions(eq, index, compiled):
     Jacobian with respect to z and the parameters ``index`` (dense, n x (3n + len(index))),
     kept per model structure: a second identification of the same parameters builds nothing.
     Compiled when asked (the points are the fit's cost; cached on disk by content, so a
-    structure compiles once): at -O0 at once, the plain flags' build (a minute of register
-    allocation for a Jacobian of some 50k instructions) left to a background builder for
-    the next runs, the same values to the bit. The compiled
+    structure compiles once): at -O0 at once, the plain flags' build (whose register
+    allocation on a dense Jacobian's straight-line code takes far longer) left to a
+    background builder for the next runs, the same values to the bit. The compiled
     residual's own derivatives are differences: the fit is given the Jacobian, and only
     CasADi's multipliers at the end would ask for them."""
     cache = _POINTS.setdefault(eq, {})
