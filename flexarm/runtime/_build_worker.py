@@ -36,7 +36,7 @@ import signal
 import subprocess
 import sys
 
-__all__ = ["main", "LATER", "QUICK_SLOTS"]
+__all__ = ["main", "eliminated", "LATER", "QUICK_SLOTS"]
 
 
 class _Stop(Exception):
@@ -109,6 +109,16 @@ def _nice(niceness):
         pass
 
 
+def eliminated(fun):
+    """The SX Function ``fun`` with its common subexpressions eliminated: the same values to
+    the bit (a subexpression computed once or twice gives the same number), shorter code."""
+    import casadi as ca  # here, not at the top: a builder nices itself before CasADi loads
+
+    args = fun.sx_in()
+    return ca.Function(fun.name(), args, fun.call(args), fun.name_in(), fun.name_out(),
+                       {"cse": True})
+
+
 def main(job_path):
     """Run the build described by the JSON file ``job_path`` (module notes).
 
@@ -138,11 +148,7 @@ def main(job_path):
         gen = ca.CodeGenerator(os.path.basename(job["source"]), {"with_header": False})
         for k, text in enumerate(job["functions"]):
             fun = ca.Function.deserialize(text)
-            if k == 0 and job.get("cse"):  # the same values to the bit, shorter code
-                args = fun.sx_in()
-                fun = ca.Function(fun.name(), args, fun.call(args), fun.name_in(),
-                                  fun.name_out(), {"cse": True})
-            gen.add(fun)
+            gen.add(eliminated(fun) if k == 0 and job.get("cse") else fun)
         gen.generate(os.path.dirname(job["source"]) + os.sep)
         del gen
         for flags, library, niceness in job["stages"]:

@@ -77,7 +77,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from ._build_worker import LATER
+from ._build_worker import LATER, eliminated
 
 __all__ = ["compile_function", "largest_piece", "cache_dir", "compiler", "wait_for_builds",
            "vm_map",
@@ -254,7 +254,7 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
         now = _library(name, functions, QUICK_FLAGS, cc)
         if not now.exists() and _accepts(cc, QUICK_FLAGS):
             with _CASADI:
-                source = _eliminated(fun) if cse else fun
+                source = eliminated(fun) if cse else fun
             try:
                 _compile(name, source, companions, options, stats, cc, QUICK_FLAGS, now)
             except _CompilerFailed:  # the builder tries the plain flags; the VM meanwhile
@@ -268,7 +268,7 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
             return _load(name, *built, options, stats)
     if cse:
         with _CASADI:
-            fun = _eliminated(fun)
+            fun = eliminated(fun)
     failure = None
     for flags, lib in accepted:
         try:
@@ -280,13 +280,6 @@ def compile_function(fun, companions=(), options=None, stats=None, fast=False,
     _say(f"ccfail-{name}", f"compiling {name} failed ({failure}); running on CasADi's "
                            "virtual machine.")
     return fun
-
-
-def _eliminated(fun):
-    """The SX Function ``fun`` with its common subexpressions eliminated."""
-    args = fun.sx_in()
-    return ca.Function(fun.name(), args, fun.call(args), fun.name_in(), fun.name_out(),
-                       {"cse": True})
 
 
 def _await_builder(accepted):
