@@ -636,7 +636,8 @@ def build_parser():
     p.add_argument("--warm-start", nargs="+", metavar="KEY=VALUE",
                    help="first solve the problem on the model with these overrides and start "
                         "from that solution, e.g. --warm-start payload.offset=[0,0,0] with "
-                        "--offset (an offset payload rarely converges otherwise)")
+                        "--offset (a continuation in the offset; a single offset design "
+                        "already starts from the centred solution by default)")
     p.add_argument("--robust", default=None, metavar="{mean,worst}",
                    help="robust vibration term over the cases (--offset or --case; default "
                         "mean)")

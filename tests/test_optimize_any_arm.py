@@ -257,6 +257,48 @@ def test_the_coarse_nlp_is_radau_of_its_own_input():
     assert grid > 100 * np.max(np.abs(nlp["u"] - tip["radau"]["u"])) / peak
 
 
+def test_a_grid_too_coarse_for_the_rest_band_still_gives_a_manoeuvre():
+    """The paper's PTP on the one-mode arm in 1 s is solvable (N = 12 converges at the first
+    attempt, its modes within the rest band at T), but on N = 6 intervals of 167 ms (the
+    9-Hz bending mode at the target has omega h = 9.4, so Radau's collocation keeps a third
+    of its amplitude per interval, and theta1 runs at its 3 rad/s bound) the banded problem
+    is infeasible: the ladder prices the modes' rest instead and that converges. The answer
+    is that manoeuvre, less accurate and saying so: its joints reach the target exactly (the
+    joints' rest stays a constraint: to IPOPT's tolerance, 1e-9 with margin) and the CVODES
+    replay's joints agree within verify's 1e-3; its modes do not end at rest (the N = 12
+    solution's modes are within 1e-2 of the static sag, as the band asks; the N = 6 one
+    leaves over 100x more energy in them at T: it cannot be within the band), the metadata
+    and the message say by how much and to raise N, and verify does not call it ok."""
+    from flexarm.optimize.problem import REST_BAND
+
+    model, start, target, T = _bundled("spherical_rrp")
+    q_eq = model.static_equilibrium(np.concatenate([target, np.zeros(model.nq - 3)]))
+    sag = np.max(np.abs(q_eq[3:]))
+    fine = optimize_ptp(model, start, target, T=T, N=12)
+    assert fine.status == "ok" and len(fine.attempts) == 1, fine.message
+    assert np.max(np.abs(fine.q[-1, 3:] - q_eq[3:])) <= 10 * REST_BAND * sag
+    traj = optimize_ptp(model, start, target, T=T, N=6)
+    assert traj.status == "ok", traj.message
+    rest = traj.metadata["rest_at_T"]
+    assert rest["priced"] and not rest["within_band"] and rest["band_multiple"] > 1
+    priced = [a for a in traj.attempts if a["what"].startswith("the modes' rest")]
+    assert len(priced) == 1 and priced[0]["return_status"] == "Solve_Succeeded"
+    assert traj.attempts[-1]["what"] == "the rest band again from the priced solution"
+    assert traj.attempts[-1]["return_status"] != "Solve_Succeeded"
+    assert "cannot bring them within the rest band" in traj.message and "larger N" in traj.message
+    np.testing.assert_allclose(traj.q[-1, :3], q_eq[:3], atol=1e-9)
+    np.testing.assert_allclose(traj.qd[-1, :3], 0.0, atol=1e-9)
+    energy = {}  # left at T about the static equilibrium (M, K there: numpy, not the NLP's)
+    M, K = (np.array(f(q_eq)) for f in (model.dynamics.mass_matrix, model.dynamics.stiffness))
+    for name, t in (("fine", fine), ("coarse", traj)):
+        dq = t.q[-1] - q_eq
+        energy[name] = 0.5 * t.qd[-1] @ M @ t.qd[-1] + 0.5 * dq[3:] @ K[3:, 3:] @ dq[3:]
+    assert energy["coarse"] > 100 * energy["fine"]  # measured 1.7e-6 J against 1.8e-9 J
+    check = verify(model, traj)
+    assert check.status == "failed" and traj.message in check.message
+    assert check.replay.status == "ok" and check.agreement["joints"] <= 1e-3, check.message
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow)
                                   if n == "ur5_flexible" else n for n in sorted(FEW_MODES)])

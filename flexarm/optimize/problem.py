@@ -36,7 +36,7 @@ from .solve import (FIRST_MAX_ITER, RELAXED_OPTIONS, WARM_START_OPTIONS, Attempt
 from .trajectory import Trajectory
 from .transcription import Collocation, MultipleShooting, Transcription, hermite, law_points
 
-__all__ = ["DesignOptions", "PTPProblem",
+__all__ = ["DesignOptions", "PTPProblem", "Rung",
            "optimize_ptp", "quasi_static_path", "transcription_method", "END_RESTS", "LOOPS",
            "REST_BAND", "DYNAMIC_RANGE"]
 
@@ -290,10 +290,14 @@ class PTPProblem:
             When the solve fails or stalls (no convergence within
             :data:`~flexarm.optimize.solve.FIRST_MAX_ITER` iterations unless
             ``ipopt_options`` set ``ipopt.max_iter``), try the rungs of the ladder in turn, each
-            warm-starting the next: the quasi-static path as guess; a coarse grid,
-            then the asked one; looser tolerances, then tightened. It stops when two attempts
-            on the asked grid find the problem infeasible. A ``ipopt.max_iter`` of the
-            caller's caps every attempt. Every attempt is in the Trajectory's ``attempts``.
+            warm-starting the next: the quasi-static path as guess; the modes' rest at T
+            priced instead of banded, then the band from that solution; a coarse grid, then
+            the asked one; looser tolerances, then tightened. When two attempts on the asked
+            grid find the banded problem infeasible only the priced rest is tried; when it
+            alone converges it is the answer, less accurate: ``metadata["rest_at_T"]`` and
+            the message say how far from rest its modes end (a grid too coarse for the
+            inputs to bring them within the band). A ``ipopt.max_iter`` of the caller's caps
+            every attempt. Every attempt is in the Trajectory's ``attempts``.
 
         Returns
         -------
@@ -306,77 +310,122 @@ class PTPProblem:
         user = dict(ipopt_options or {})
         attempts, last = [], {}
 
-        def attempt(what, meth, start, options):
-            nlp = self.build(meth, start, derivatives)
+        def attempt(rung, start):
+            nlp = self.build(rung.method, start, derivatives, rung.rest)
             solved = run_ipopt(nlp.opti, _ipopt_options(
                 verbose, self.closed_loop,
-                pointwise_derivatives(nlp.opti, nlp.heavy) if nlp.heavy else None, options),
-                progress)
-            attempts.append(Attempt(what, meth.N, solved.iterations, round(solved.solve_s, 3),
-                                    solved.return_status, reason(solved.return_status)))
+                pointwise_derivatives(nlp.opti, nlp.heavy) if nlp.heavy else None,
+                rung.options), progress)
+            attempts.append(Attempt(rung.what, rung.method.N, solved.iterations,
+                                    round(solved.solve_s, 3), solved.return_status,
+                                    reason(solved.return_status)))
             last.update(nlp=nlp, solved=solved)
             return self.trajectory(nlp, solved)
 
         first = dict(user)
         if ladder:  # a stall hands over to the ladder instead of running 500 iterations
             first.setdefault("ipopt.max_iter", FIRST_MAX_ITER)
-        traj = attempt("as asked" if guess is None else "from the given guess", method, guess,
-                       first)
+        traj = attempt(Rung("as asked" if guess is None else "from the given guess", method,
+                            None, first), guess)
         rungs = self._ladder(method, guess, user) if ladder else []
-        final, tried = True, True  # the last attempt answers the asked problem; it ran
-        for what, rung_method, warm_from, options in rungs:
+        final, tried, priced = True, True, None  # the last attempt answers the asked
+        # problem; it ran; the converged solution with the modes' rest priced, if any
+        for rung in rungs:
             if traj.status == "ok" and final:
                 break
-            if sum(a.reason == "infeasible" and a.N == method.N for a in attempts) >= 2:
-                break  # infeasible on the asked grid from two starts: the problem's limits
-            continues = warm_from is not None and warm_from is not _consistent
+            if sum(a.reason == "infeasible" and a.N == method.N for a in attempts) >= 2 \
+                    and rung.rest == "band":
+                continue  # infeasible on the asked grid from two starts: only the priced rest
+            continues = rung.start is not None and rung.start is not _consistent
             if continues and not tried:
                 continue  # its predecessor (a coarse grid) was not taken
-            start = guess if warm_from is None else warm_from(traj)
+            start = guess if rung.start is None else rung.start(traj)
             tried = False
             if isinstance(start, Trajectory) and start is not guess and not all(
                     np.all(np.isfinite(np.asarray(a, float)))
                     for a in (start.tau, start.q, start.qd)):
                 continue  # a diverged iterate is no guess
             try:
-                self.check_method(rung_method, start, derivatives)
+                self.check_method(rung.method, start, derivatives)
             except OptimizationError:  # a rung this problem cannot take (e.g. too few intervals)
                 continue
-            traj = attempt(what, rung_method, start, options)
-            # a coarse grid's or a looser tolerance's solution is only a guess for the next
-            final = rung_method.N == method.N and options.get("ipopt.tol") == \
-                user.get("ipopt.tol", options.get("ipopt.tol")) and what != "relaxed tolerances"
+            traj = attempt(rung, start)
             tried = True
+            if rung.rest == "penalty" and traj.status == "ok":
+                # a feasible point of the asked problem at best, not its optimum: the band
+                # again from it; if that fails the priced rest is the answer
+                priced = self._priced(traj, last["nlp"], last["solved"])
+                traj = attempt(Rung("the rest band again from the priced solution", method,
+                                    _same, dict(WARM_START_OPTIONS, **user)), traj)
+            # a coarse grid's or a looser tolerance's solution is only a guess for the next
+            final = rung.method.N == method.N and rung.options.get("ipopt.tol") == \
+                user.get("ipopt.tol", rung.options.get("ipopt.tol")) and \
+                rung.what != "relaxed tolerances"
             if not final and traj.status == "ok":
                 traj.status = "not_converged"  # never the answer on its own
+        if priced is not None and not (traj.status == "ok" and final):
+            # the band is out of the grid's reach: the priced rest is the answer, less
+            # accurate (its message and the replay say by how much)
+            return self._finish(priced, attempts, None, None)
         return self._finish(traj, attempts, last["nlp"], last["solved"])
 
+    def _priced(self, traj, nlp, solved):
+        """The Trajectory of the ladder's priced-rest rung with how far from rest its modes
+        end at T (``metadata["rest_at_T"]``: the largest distance in units of the band, which
+        mode, and whether it is within) and, when outside the band, so in its message."""
+        labels = [lab for c in nlp.cases[:1] for lab in _mode_labels(c.model)]
+        away = np.abs(np.array(solved.value(nlp.away), float).ravel())
+        worst = int(np.argmax(away))
+        within = bool(away[worst] <= 1.0)
+        traj.metadata["rest_at_T"] = {"priced": True, "within_band": within,
+                                      "band_multiple": float(away[worst]),
+                                      "worst": labels[worst] if worst < len(labels) else None}
+        if not within:
+            traj.message = (
+                f"IPOPT converged with the modes' rest at T priced instead of banded: this "
+                f"grid cannot bring them within the rest band (REST_BAND {REST_BAND:g} of "
+                f"their size); {traj.metadata['rest_at_T']['worst']} ends {away[worst]:.3g} "
+                f"times the band from rest at T. The replay says how much rings on; a finer "
+                f"grid (larger N) or a longer T brings it to rest")
+        return traj
+
     def _ladder(self, method, guess, user):
-        """The rungs tried after a failed or stalled solve, each (what, method, where its
-        guess comes from: None for the caller's guess, else a function of the previous rung's
-        Trajectory, IPOPT's options): without the caller's guess, the dynamically consistent
-        one (:func:`quasi_static_path`, :data:`CONSISTENT`); a coarse grid (a quarter
-        of the intervals), then the asked grid from its solution; looser tolerances, then the
+        """The :class:`Rung` records tried after a failed or stalled solve: without the
+        caller's guess, the dynamically consistent one (:func:`quasi_static_path`,
+        :data:`CONSISTENT`); when the problem asks modes to end at rest, their rest priced
+        instead of banded (on a grid too coarse for the inputs to bring an unresolved mode
+        within the band the banded problem is infeasible while the manoeuvre is not; the
+        solve then tries the band again from that solution); a coarse grid (a quarter of
+        the intervals), then the asked grid from its solution; looser tolerances, then the
         same problem tightened from that solution. Each continuation starts from its
         predecessor with IPOPT's warm-start options (a small barrier parameter keeps the
         guess)."""
         tight = dict(WARM_START_OPTIONS, **user)
         rungs = []
         if guess is None:
-            rungs.append(("the quasi-static path and its inverse dynamics as guess", method,
-                          _consistent, dict(user)))
+            rungs.append(Rung("the quasi-static path and its inverse dynamics as guess", method,
+                              _consistent, dict(user)))
+        if self._rests_modes():  # then the band again from its solution (see solve)
+            rungs.append(Rung("the modes' rest at T priced (their energy left) instead of "
+                              "banded", method, None, dict(user), rest="penalty"))
         coarse_N = max(4, method.N // 4)
         if coarse_N < method.N:
             coarse = replace(method, N=coarse_N)
-            rungs += [(f"coarse grid (N = {coarse_N})", coarse, None,
-                       dict({"ipopt.max_iter": 300}, **user)),
-                      (f"the asked grid (N = {method.N}) from the coarse solution", method,
-                       lambda t: t, tight)]
-        rungs += [("relaxed tolerances", method, None, dict(RELAXED_OPTIONS, **{
+            rungs += [Rung(f"coarse grid (N = {coarse_N})", coarse, None,
+                           dict({"ipopt.max_iter": 300}, **user)),
+                      Rung(f"the asked grid (N = {method.N}) from the coarse solution", method,
+                           _same, tight)]
+        rungs += [Rung("relaxed tolerances", method, None, dict(RELAXED_OPTIONS, **{
                       k: v for k, v in user.items() if k not in ("ipopt.tol",
                                                                "ipopt.acceptable_tol")})),
-                  ("tight tolerances from the relaxed solution", method, lambda t: t, tight)]
+                  Rung("tight tolerances from the relaxed solution", method, _same, tight)]
         return rungs
+
+    def _rests_modes(self):
+        """Whether the first model must end with its modes at rest within the band (a rest
+        target without a residual-energy bound, on a model with modes)."""
+        return bool(self.target[2]) and self.limits.residual_energy is None and \
+            self.models[0].nq > self.models[0].ntau
 
     def _finish(self, traj, attempts, nlp, solved):
         """The last attempt's Trajectory with every attempt recorded, its solve time the sum
@@ -432,11 +481,14 @@ class PTPProblem:
             method.law_fractions()  # refused by a transcription that cannot hold it
         return method
 
-    def build(self, method, guess=None, derivatives="pointwise"):
+    def build(self, method, guess=None, derivatives="pointwise", rest="band"):
         """The NLP of this problem transcribed by ``method`` (checked by
         :meth:`check_method`), its variables seeded from ``guess`` (a :class:`~flexarm.Trajectory`,
         or None for the default guess): a record of the Opti problem and what :meth:`trajectory`
-        reads back."""
+        reads back. ``rest="penalty"`` asks the modes of the model that must end at rest to
+        rest at T as closely as the grid allows (``objective.terminal`` times their energy
+        left, as the further models of a robust design pay) instead of within
+        :data:`REST_BAND` (the ladder's last rung: on a grid too coarse for the band)."""
         N, models, objective, limits = method.N, self.models, self.objective, self.limits
         model = models[0]
         nj, n = model.ntau, model.nq
@@ -461,6 +513,7 @@ class PTPProblem:
         heavy = [] if derivatives == "pointwise" else None
         (qs0, qds0, _), (qsT, qdsT, rest_end) = self.start, self.target
         cases, vib_terms, user = [], [], 0  # cases: a _Case per model
+        away = []  # the resting model's modes at T from rest, in units of the band
         hold = None
         if self.closed_loop:
             hold = opti.variable(nj)  # the feedforward after T (the reference's holding input)
@@ -499,7 +552,7 @@ class PTPProblem:
                                np.concatenate([q_end, np.zeros(n)]))
                 held = ca.DM(1.0 / np.asarray(limits.tau, float)) * (u_end - tauT)
                 if i == 0 or self.end_rest == "all":  # at rest, its controller holding it
-                    _rest_at_end(ledger, m, Sx * (X[:, -1] - np.concatenate([qT, np.zeros(n)])))
+                    vib = vib + self._rest(ledger, m, X, Sx, qT, rest, away)
                     ledger.add(f"controller holding {m.name} at T", held == 0, [1.0])
                 elif self.end_rest == "held":  # its controller holds it at T; it rings on
                     ledger.add(f"controller holding {m.name} at T", held == 0, [1.0])
@@ -519,7 +572,7 @@ class PTPProblem:
                     ledger.add(f"residual energy of {m.name}",
                                _energy_left(m, X[:, -1], qT) <= limits.residual_energy, [1.0])
                 else:
-                    _rest_at_end(ledger, m, Sx * (X[:, -1] - np.concatenate([qT, np.zeros(n)])))
+                    vib = vib + self._rest(ledger, m, X, Sx, qT, rest, away)
             else:
                 # one open-loop input cannot bring arms of different inertia to rest at the
                 # same joint values (J1 qdd = J2 qdd' = tau has no common solution), so only
@@ -560,7 +613,21 @@ class PTPProblem:
         if free_T:
             J = J + objective.time * Tv
         opti.minimize(J)
-        return _NLP(opti, cases, U, hold, Tv, J, heavy, N, free_T, fractions, ledger)
+        return _NLP(opti, cases, U, hold, Tv, J, heavy, N, free_T, fractions, ledger,
+                    ca.vertcat(*away) if away else None)
+
+    def _rest(self, ledger, m, X, Sx, qT, rest, away):
+        """Rest at T of model ``m`` (:func:`_rest_at_end`), its modes within the band or, with
+        ``rest="penalty"``, at the price of their energy left: the term it adds to the model's
+        vibration (zero with the band). ``away`` collects the modes' distance from rest in
+        units of the band."""
+        n = m.nq
+        e = Sx * (X[:, -1] - np.concatenate([qT, np.zeros(n)]))
+        modes = _rest_at_end(ledger, m, e, band=rest == "band")
+        if modes is not None:
+            away.append(modes * (DYNAMIC_RANGE / REST_BAND))
+        return self.objective.terminal * _energy_left(m, X[:, -1], qT) if rest == "penalty" \
+            else 0
 
     def _close_loop(self, ledger, law, nc, grid, Ui, ref, ff, h, N, xc0, fractions):
         """Make the input Ui of one model's grid the law following the reference node states
@@ -699,6 +766,7 @@ class _NLP:
     free_T: bool
     fractions: object = None
     ledger: object = None
+    away: object = None  # the resting model's modes at T from rest, in units of the band
 
 
 def transcription_method(transcription, N):
@@ -815,6 +883,34 @@ def _consistent(previous):
     return CONSISTENT
 
 
+def _same(previous):
+    """The ladder's continuation: the previous rung's solution as the guess."""
+    return previous
+
+
+@dataclass
+class Rung:
+    """One rung of :meth:`PTPProblem.solve`'s ladder: what it tries (for the attempts'
+    record), the transcription, where its guess comes from (None: the caller's guess; else a
+    function of the previous rung's Trajectory, e.g. :func:`_same`), IPOPT's options and how
+    the resting model's modes must rest at T (``"band"`` or ``"penalty"``, see
+    :meth:`PTPProblem.build`)."""
+
+    what: str
+    method: object
+    start: object
+    options: dict
+    rest: str = "band"
+
+
+def _mode_labels(m):
+    """The names of a model's modal states: its modes, then their rates (as
+    :func:`_rest_at_end` orders them)."""
+    labels = _state_labels(m)
+    n, nj = m.nq, m.ntau
+    return [labels[i] for i in range(2 * n) if not (i < nj or n <= i < n + nj)]
+
+
 #: The guess of the ladder's first rung: :func:`quasi_static_path` (the septic with the
 #: modes' quasi-static deflection, its rates and accelerations, and the inputs its inverse
 #: dynamics ask).
@@ -871,10 +967,11 @@ REST_BAND = 1e-3
 DYNAMIC_RANGE = 10.0
 
 
-def _rest_at_end(ledger, m, e):
+def _rest_at_end(ledger, m, e, band=True):
     """Rest at T at the static equilibrium, ``e`` the scaled end state less it (2n): the
     joints and their rates exactly; each mode and its rate within :data:`REST_BAND` of its
-    scale. As equalities the modes' rows are (nearly) dependent on the equations of the last
+    scale (with ``band`` False only the joints: the caller prices the modes' rest). Returns
+    the modes' rows of ``e`` (None without modes). As equalities the modes' rows are (nearly) dependent on the equations of the last
     interval whenever a mode is (nearly) uncontrollable from the inputs: an out-of-plane mode
     a planar move never excites stays at its rest by its own equation, and a mode stiffer
     than the grid resolves sits at the quasi-static deflection of the last input. The
@@ -884,13 +981,16 @@ def _rest_at_end(ledger, m, e):
     joints = list(range(nj)) + list(range(n, n + nj))
     modes = [i for i in range(2 * n) if i not in joints]
     labels = _state_labels(m)
-    band = REST_BAND / DYNAMIC_RANGE  # e is in units of the scales
     ledger.add(f"rest at T of {m.name}'s joints", e[joints] == 0, [1.0],
                [labels[i] for i in joints])
-    if modes:
+    if not modes:
+        return None
+    if band:
+        width = REST_BAND / DYNAMIC_RANGE  # e is in units of the scales
         ledger.add(f"rest at T of {m.name}'s modes",
-                   ledger.opti.bounded(-band, e[modes], band), [1.0],
+                   ledger.opti.bounded(-width, e[modes], width), [1.0],
                    [labels[i] for i in modes])
+    return e[modes]
 
 
 def _state_labels(m):

@@ -236,6 +236,8 @@ def verify(model, traj, controller=None, start=None, tolerance=None, hold=1.0, i
     problems = []
     if traj.status != "ok":
         problems.append(f"IPOPT did not converge ({traj.message})")
+    if not traj.metadata.get("rest_at_T", {}).get("within_band", True):
+        problems.append(traj.message)  # the modes' rest priced: out of the grid's reach
     if rep.status != "ok":
         problems.append(f"the replay did not finish ({rep.message})")
     if not m["grid_error"]["joints"] <= tolerance.joints:

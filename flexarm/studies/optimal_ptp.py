@@ -114,8 +114,9 @@ def run_optimal_ptp(model="spherical_rrp", controller="lqi_paper", overrides=Non
 
     ``warm_start`` is an earlier :class:`~flexarm.Trajectory` of the same manoeuvre to start
     from, or a dict of model overrides: the same problem is first solved on the model with
-    them and its solution is the start (``{"payload.offset": [0, 0, 0]}``: an offset payload
-    rarely converges from the default guess, from the centred solution it does). By default
+    them and its solution is the start (``{"payload.offset": [0, 0, 0]}``: a continuation in
+    the offset; the paper's offsets in a 0.1 m box also converge from the default guess, see
+    tests/test_optimize_any_arm.py). By default
     (``warm_start=None``) a single design on a model with offset bodies is solved so, by
     continuation in the offset: first with every offset zero (:func:`centred_overrides`), then
     from that solution; ``warm_start=False`` starts from the default guess instead.
