@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["MUMPS_PIVTOL", "WARM_START_OPTIONS", "FIRST_MAX_ITER", "RELAXED_OPTIONS", "REASONS",
+__all__ = ["MUMPS_PIVTOL", "MUMPS_PIVOT_ORDER", "WARM_START_OPTIONS", "FIRST_MAX_ITER", "RELAXED_OPTIONS", "REASONS",
            "Solved", "Attempt", "ConstraintBlock", "Ledger", "explain", "ipopt_options",
            "most_violated", "describe", "reason", "run_ipopt"]
 
@@ -19,6 +19,13 @@ __all__ = ["MUMPS_PIVTOL", "WARM_START_OPTIONS", "FIRST_MAX_ITER", "RELAXED_OPTI
 #: the default: with 1e-4 the minimum-time chain of scripts/minimum_time_ptp.py ends at another
 #: optimum whose replay misses the joint tolerance.
 MUMPS_PIVTOL = 1e-4
+
+#: MUMPS's fill-reducing ordering of the KKT matrix (ICNTL(7)): 6, approximate minimum degree
+#: with quasi-dense row detection (QAMD), instead of IPOPT's default 7 (MUMPS chooses). The
+#: collocation KKT matrix is block-banded in time with a few dense rows (a free horizon, the
+#: holding input of a closed loop), which minimum-degree orderings suit; MUMPS's own choice
+#: spent twice the factorisation time on the paper's PTP (N = 100) for the same optimum.
+MUMPS_PIVOT_ORDER = 6
 
 #: IPOPT's options for a continuation from a nearby problem's solution: keep the guess (a
 #: small barrier parameter, IPOPT's warm-start initialisation) instead of pushing it back into
@@ -47,12 +54,14 @@ def explain(status):
 
 def ipopt_options(verbose=False, closed_loop=False, derivatives=None, extra=None):
     """The options the solve gives CasADi's IPOPT plugin: 500 iterations, tolerance 1e-6, the
-    adaptive barrier update, MUMPS's larger pivot tolerance (:data:`MUMPS_PIVTOL`) for a
+    adaptive barrier update, MUMPS's ordering :data:`MUMPS_PIVOT_ORDER`, its larger pivot
+    tolerance (:data:`MUMPS_PIVTOL`) for a
     closed-loop design, the point-by-point derivatives when given (a dict of ``jac_g`` and
     ``hess_lag`` Functions), then the caller's ``extra`` over all of these."""
     options = {"ipopt.max_iter": 500, "ipopt.tol": 1e-6,
                "ipopt.print_level": 5 if verbose else 0, "print_time": False,
-               "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive"}
+               "ipopt.sb": "yes", "ipopt.mu_strategy": "adaptive",
+               "ipopt.mumps_pivot_order": MUMPS_PIVOT_ORDER}
     if closed_loop:
         options["ipopt.mumps_pivtol"] = MUMPS_PIVTOL
     options.update(derivatives or {})
