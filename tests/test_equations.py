@@ -142,23 +142,20 @@ def test_the_compiled_per_point_derivatives_equal_the_virtual_machines_to_the_bi
     rigid planar arm, whose derivatives (19k instructions for the Hessian) compile in
     seconds; with modes they take a minute or more (the spherical arm with one mode per
     field: 222 s for the Jacobian's register allocation), and the same held on four
-    bundled models, measured. In an empty cache of its own: its builders then wait for no
-    other model's in the build slots (the libraries built, compiled() is the plain one)."""
-    import time
-
-    from flexarm.runtime.codegen import Switching, cache_dir, compiler
+    bundled models, measured. In an empty cache of its own, the plain build done here in
+    the foreground (the background builders' last stage, at the lowest priority, would wait
+    for the suite's other worker): point_derivatives then loads those libraries from the
+    cache, as every run after a first one does."""
+    from flexarm.runtime.codegen import compile_function, compiler
 
     model = load_model("planar_rp", {"link2.modes.bending": 0})
     eq, p = model.equations, model.dynamics.parameter_values
-    (jac_c, hess_c), (jac_v, hess_v) = eq.point_derivatives(True), eq.point_derivatives(False)
-    deadline = time.monotonic() + 600  # from an empty cache they are built in the background
-    while list(cache_dir().glob("planar_rp_point_*.lock")) or any(
-            isinstance(f, Switching) and f.compiled() is None for f in (jac_c, hess_c)):
-        assert time.monotonic() < deadline, "the background builds did not end"
-        time.sleep(0.2)
-    for f in (jac_c, hess_c):  # loaded from the cache, or switched to the built library
-        assert (f.is_a("External") or (isinstance(f, Switching) and f.compiled() is not None)
-                ) == (compiler() is not None)
+    jac_v, hess_v = eq.point_derivatives(False)
+    for f in (jac_v, hess_v):
+        compile_function(f, cse=True)  # as the background builder's plain stage
+    jac_c, hess_c = eq.point_derivatives(True)
+    for f in (jac_c, hess_c):  # loaded from the cache
+        assert f.is_a("External") == (compiler() is not None)
     N = 20
     points = []
     for _ in range(N):
