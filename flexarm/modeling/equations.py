@@ -524,8 +524,9 @@ class Equations:
         companions = ()
         if jacobian in ("exact", "stiff"):
             nominal = ca.SX.sym("out_residual", self.nq)
-            if jacobian == "exact":
-                blocks = [ca.jacobian(r, a) for a in args[:4]]
+            if jacobian == "exact":  # from the virtual power, as the point derivatives
+                r_power = self._power_residual()[2]
+                blocks = [ca.jacobian(r_power, a) for a in args[:4]]
             else:  # the stiff part (see _stiff_companion): M, dV/dq and the forces' rates
                 Q, dV = self._forces
                 blocks = [ca.jacobian(dV - Q, s["q"]), -ca.jacobian(Q, s["qd"]), s["M"],
@@ -650,6 +651,15 @@ class Equations:
                       - ca.jtimes(0.5 * ca.dot(f, W @ f), q, mu))
         return power
 
+    def _power_residual(self):
+        """(mu, mu' r, r) with the virtual power's common subexpressions eliminated before it
+        is differentiated, r its gradient in mu: the residual the derivatives of
+        :meth:`point_derivatives` and of :meth:`implicit`'s exact Jacobian come from (about
+        half the operations of differentiating M qdd - rhs, equal to rounding)."""
+        mu = ca.SX.sym("mu", self.nq)
+        power = ca.cse(self._virtual_power(mu))
+        return mu, power, ca.cse(ca.gradient(power, mu))
+
     def point_derivatives(self, compiled=True):
         """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit residual r,
         z = (q, qd, qdd, tau) (the optimisation's collocation points). Compiled once per
@@ -669,12 +679,7 @@ class Equations:
     def _point_derivatives(self, compiled):
         s = self.symbols
         z = ca.vertcat(s["q"], s["qd"], s["qdd"], s["tau"])
-        mu = ca.SX.sym("mu", self.nq)
-        # both from the virtual power mu' r (module notes), its common subexpressions
-        # eliminated before differentiating: about half the operations of differentiating
-        # mu' (M qdd - rhs), equal to rounding; its gradient in mu is the residual r
-        power = ca.cse(self._virtual_power(mu))
-        r = ca.cse(ca.gradient(power, mu))
+        mu, power, r = self._power_residual()  # both from the virtual power (module notes)
         H = ca.hessian(power, z)[0]
         jac = ca.Function(f"{self.name}_point_jac", [z, s["p"]], [ca.jacobian(r, z)],
                           ["z", "p"], ["J"])
