@@ -488,7 +488,8 @@ class PTPProblem:
         reads back. ``rest="penalty"`` asks the modes of the model that must end at rest to
         rest at T as closely as the grid allows (``objective.terminal`` times their energy
         left, as the further models of a robust design pay) instead of within
-        :data:`REST_BAND` (the ladder's last rung: on a grid too coarse for the band)."""
+        :data:`~flexarm.optimize.problem.REST_BAND` (a rung of the ladder: on a grid too
+        coarse for the band)."""
         N, models, objective, limits = method.N, self.models, self.objective, self.limits
         model = models[0]
         nj, n = model.ntau, model.nq
@@ -891,9 +892,9 @@ def _same(previous):
 @dataclass
 class Rung:
     """One rung of :meth:`PTPProblem.solve`'s ladder: what it tries (for the attempts'
-    record), the transcription, where its guess comes from (None: the caller's guess; else a
-    function of the previous rung's Trajectory, e.g. :func:`_same`), IPOPT's options and how
-    the resting model's modes must rest at T (``"band"`` or ``"penalty"``, see
+    record), the transcription, where its guess comes from (None: the caller's guess; else
+    a function of the previous rung's Trajectory, e.g. returning it), IPOPT's options and
+    how the resting model's modes must rest at T (``"band"`` or ``"penalty"``, see
     :meth:`PTPProblem.build`)."""
 
     what: str
