@@ -380,7 +380,10 @@ class PTPProblem:
         traj.metadata["rest_at_T"] = {"priced": True, "within_band": within,
                                       "band_multiple": float(away[worst]),
                                       "worst": labels[worst] if worst < len(labels) else None}
-        if not within:
+        if within:
+            traj.message = ("IPOPT converged with the modes' rest at T priced (their energy "
+                            "left) instead of banded; they end within the rest band")
+        else:
             traj.message = (
                 f"IPOPT converged with the modes' rest at T priced instead of banded: this "
                 f"grid cannot bring them within the rest band (REST_BAND {REST_BAND:g} of "
