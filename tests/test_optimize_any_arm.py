@@ -264,11 +264,13 @@ def test_a_grid_too_coarse_for_the_rest_band_still_gives_a_manoeuvre():
     of its amplitude per interval, and theta1 runs at its 3 rad/s bound) the banded problem
     is infeasible: the ladder prices the modes' rest instead and that converges. The answer
     is that manoeuvre, less accurate and saying so: its joints reach the target exactly (the
-    joints' rest stays a constraint: to IPOPT's tolerance, 1e-9 with margin) and the CVODES
-    replay's joints agree within verify's 1e-3; its modes do not end at rest (the N = 12
-    solution's modes are within 1e-2 of the static sag, as the band asks; the N = 6 one
-    leaves over 100x more energy in them at T: it cannot be within the band), the metadata
-    and the message say by how much and to raise N, and verify does not call it ok."""
+    joints' rest stays a constraint, linear in the NLP's variables, so IPOPT's Newton steps
+    meet it to rounding: 1e-9 with margin) and the CVODES replay's joints agree within
+    verify's 1e-3; its modes do not end at rest (the N = 12 solution's modes end within 1e-2
+    of the static sag, as in test_rest_to_rest_ends_in_the_static_equilibrium; the N = 6
+    one leaves over 100x more energy in them at T, measured 940x), the metadata names the
+    modal state farthest from rest, the message says so and to raise N, and verify does
+    not call it ok."""
     from flexarm.optimize.problem import REST_BAND
 
     model, start, target, T = _bundled("spherical_rrp")
@@ -281,6 +283,9 @@ def test_a_grid_too_coarse_for_the_rest_band_still_gives_a_manoeuvre():
     assert traj.status == "ok", traj.message
     rest = traj.metadata["rest_at_T"]
     assert rest["priced"] and not rest["within_band"] and rest["band_multiple"] > 1
+    modal = list(model.coordinates[3:])
+    assert rest["worst"] in modal + [f"rate of {c}" for c in modal]
+    assert f"{rest['worst']} ends {rest['band_multiple']:.3g} times the band" in traj.message
     priced = [a for a in traj.attempts if a["what"].startswith("the modes' rest")]
     assert len(priced) == 1 and priced[0]["return_status"] == "Solve_Succeeded"
     assert traj.attempts[-1]["what"] == "the rest band again from the priced solution"

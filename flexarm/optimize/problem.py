@@ -302,13 +302,15 @@ class PTPProblem:
         Returns
         -------
         Trajectory
-            ``status`` ``"ok"`` only when IPOPT reports Solve_Succeeded; otherwise the message
+            ``status`` ``"ok"`` only when IPOPT reports Solve_Succeeded, on the asked problem
+            or, as the ladder's answer of last resort, on it with the modes' rest priced
+            (``metadata["rest_at_T"]`` and the message then say so); otherwise the message
             and ``metadata["failure"]`` say why (infeasible, iteration limit or numerical) and
             which constraint is most violated (its name, what row of it, and the time).
         """
         method = self.check_method(method, guess, derivatives)
         user = dict(ipopt_options or {})
-        attempts, last = [], {}
+        attempts, last, banded = [], {}, []  # banded: the attempts on the banded problem
 
         def attempt(rung, start):
             nlp = self.build(rung.method, start, derivatives, rung.rest)
@@ -319,6 +321,8 @@ class PTPProblem:
             attempts.append(Attempt(rung.what, rung.method.N, solved.iterations,
                                     round(solved.solve_s, 3), solved.return_status,
                                     reason(solved.return_status)))
+            if rung.rest == "band":
+                banded.append(attempts[-1])
             last.update(nlp=nlp, solved=solved)
             return self.trajectory(nlp, solved)
 
@@ -333,9 +337,10 @@ class PTPProblem:
         for rung in rungs:
             if traj.status == "ok" and final:
                 break
-            if sum(a.reason == "infeasible" and a.N == method.N for a in attempts) >= 2 \
+            if sum(a.reason == "infeasible" and a.N == method.N for a in banded) >= 2 \
                     and rung.rest == "band":
-                continue  # infeasible on the asked grid from two starts: only the priced rest
+                continue  # banded, infeasible on the asked grid from two starts: only the
+                # priced rest
             continues = rung.start is not None and rung.start is not _consistent
             if continues and not tried:
                 continue  # its predecessor (a coarse grid) was not taken
@@ -373,16 +378,19 @@ class PTPProblem:
         """The Trajectory of the ladder's priced-rest rung with how far from rest its modes
         end at T (``metadata["rest_at_T"]``: the largest distance in units of the band, which
         mode, and whether it is within) and, when outside the band, so in its message."""
-        labels = [lab for c in nlp.cases[:1] for lab in _mode_labels(c.model)]
-        away = np.abs(np.array(solved.value(nlp.away), float).ravel())
+        expressions, labels = zip(*nlp.away)
+        labels = [lab for per_model in labels for lab in per_model]
+        away = np.abs(np.array(solved.value(ca.vertcat(*expressions)), float).ravel())
         worst = int(np.argmax(away))
         within = bool(away[worst] <= 1.0)
         traj.metadata["rest_at_T"] = {"priced": True, "within_band": within,
                                       "band_multiple": float(away[worst]),
-                                      "worst": labels[worst] if worst < len(labels) else None}
+                                      "worst": labels[worst]}
         if within:
             traj.message = ("IPOPT converged with the modes' rest at T priced (their energy "
-                            "left) instead of banded; they end within the rest band")
+                            "left) instead of banded; they end within the rest band: a "
+                            "feasible point of the asked problem, not its optimum (the band "
+                            "from it did not converge)")
         else:
             traj.message = (
                 f"IPOPT converged with the modes' rest at T priced instead of banded: this "
@@ -425,10 +433,11 @@ class PTPProblem:
         return rungs
 
     def _rests_modes(self):
-        """Whether the first model must end with its modes at rest within the band (a rest
-        target without a residual-energy bound, on a model with modes)."""
-        return bool(self.target[2]) and self.limits.residual_energy is None and \
-            self.models[0].nq > self.models[0].ntau
+        """Whether the first model must end with its modes at rest within the band: a rest
+        target on a model with modes, without the residual-energy bound an open-loop problem
+        takes instead of the band."""
+        bounded = self.limits.residual_energy is not None and not self.closed_loop
+        return bool(self.target[2]) and not bounded and self.models[0].nq > self.models[0].ntau
 
     def _finish(self, traj, attempts, nlp, solved):
         """The last attempt's Trajectory with every attempt recorded, its solve time the sum
@@ -488,9 +497,10 @@ class PTPProblem:
         """The NLP of this problem transcribed by ``method`` (checked by
         :meth:`check_method`), its variables seeded from ``guess`` (a :class:`~flexarm.Trajectory`,
         or None for the default guess): a record of the Opti problem and what :meth:`trajectory`
-        reads back. ``rest="penalty"`` asks the modes of the model that must end at rest to
-        rest at T as closely as the grid allows (``objective.terminal`` times their energy
-        left, as the further models of a robust design pay) instead of within
+        reads back. ``rest="penalty"`` asks the modes of the models that must end at rest to
+        rest at T as closely as the grid allows (``objective.vibration`` times
+        ``objective.terminal`` per joule of their energy left, as the further models of a
+        robust design pay) instead of within
         :data:`~flexarm.optimize.problem.REST_BAND` (a rung of the ladder: on a grid too
         coarse for the band)."""
         N, models, objective, limits = method.N, self.models, self.objective, self.limits
@@ -517,7 +527,7 @@ class PTPProblem:
         heavy = [] if derivatives == "pointwise" else None
         (qs0, qds0, _), (qsT, qdsT, rest_end) = self.start, self.target
         cases, vib_terms, user = [], [], 0  # cases: a _Case per model
-        away = []  # the resting model's modes at T from rest, in units of the band
+        away = []  # the resting models' modes at T from rest (see _rest)
         hold = None
         if self.closed_loop:
             hold = opti.variable(nj)  # the feedforward after T (the reference's holding input)
@@ -617,19 +627,23 @@ class PTPProblem:
         if free_T:
             J = J + objective.time * Tv
         opti.minimize(J)
-        return _NLP(opti, cases, U, hold, Tv, J, heavy, N, free_T, fractions, ledger,
-                    ca.vertcat(*away) if away else None)
+        return _NLP(opti, cases, U, hold, Tv, J, heavy, N, free_T, fractions, ledger, away)
 
     def _rest(self, ledger, m, X, Sx, qT, rest, away):
         """Rest at T of model ``m`` (:func:`_rest_at_end`), its modes within the band or, with
         ``rest="penalty"``, at the price of their energy left: the term it adds to the model's
-        vibration (zero with the band). ``away`` collects the modes' distance from rest in
-        units of the band."""
+        vibration (zero with the band; in the objective it is weighed by
+        ``objective.vibration`` as the vibration is). ``away`` collects the modes' distance
+        from rest in units of the band with their labels (``model: label`` when several
+        models must rest)."""
         n = m.nq
         e = Sx * (X[:, -1] - np.concatenate([qT, np.zeros(n)]))
         modes = _rest_at_end(ledger, m, e, band=rest == "band")
         if modes is not None:
-            away.append(modes * (DYNAMIC_RANGE / REST_BAND))
+            labels = _mode_labels(m)
+            if len(self.models) > 1:
+                labels = [f"{m.name}: {label}" for label in labels]
+            away.append((modes * (DYNAMIC_RANGE / REST_BAND), labels))
         return self.objective.terminal * _energy_left(m, X[:, -1], qT) if rest == "penalty" \
             else 0
 
@@ -770,7 +784,7 @@ class _NLP:
     free_T: bool
     fractions: object = None
     ledger: object = None
-    away: object = None  # the resting model's modes at T from rest, in units of the band
+    away: list = None  # (modes at T from rest in units of the band, their labels) per model
 
 
 def transcription_method(transcription, N):
@@ -975,9 +989,10 @@ def _rest_at_end(ledger, m, e, band=True):
     """Rest at T at the static equilibrium, ``e`` the scaled end state less it (2n): the
     joints and their rates exactly; each mode and its rate within :data:`REST_BAND` of its
     scale (with ``band`` False only the joints: the caller prices the modes' rest). Returns
-    the modes' rows of ``e`` (None without modes). As equalities the modes' rows are (nearly) dependent on the equations of the last
-    interval whenever a mode is (nearly) uncontrollable from the inputs: an out-of-plane mode
-    a planar move never excites stays at its rest by its own equation, and a mode stiffer
+    the modes' rows of ``e`` (None without modes). As equalities the modes' rows are
+    (nearly) dependent on the equations of the last interval whenever a mode is (nearly)
+    uncontrollable from the inputs: an out-of-plane mode a planar move never excites
+    stays at its rest by its own equation, and a mode stiffer
     than the grid resolves sits at the quasi-static deflection of the last input. The
     equality Jacobian then has singular values of 1e-12 and IPOPT regularises and crawls;
     a band a thousandth of each mode's size wide is inactive in those directions."""
