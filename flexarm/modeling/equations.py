@@ -655,10 +655,13 @@ class Equations:
         """(mu, mu' r, r) with the virtual power's common subexpressions eliminated before it
         is differentiated, r its gradient in mu: the residual the derivatives of
         :meth:`point_derivatives` and of :meth:`implicit`'s exact Jacobian come from (about
-        half the operations of differentiating M qdd - rhs, equal to rounding)."""
-        mu = ca.SX.sym("mu", self.nq)
-        power = ca.cse(self._virtual_power(mu))
-        return mu, power, ca.cse(ca.gradient(power, mu))
+        half the operations of differentiating M qdd - rhs, equal to rounding). Built once
+        per model: both callers may ask for it in one run."""
+        def build():
+            mu = ca.SX.sym("mu", self.nq)
+            power = ca.cse(self._virtual_power(mu))
+            return mu, power, ca.cse(ca.gradient(power, mu))
+        return self._memo(("power_residual",), build)
 
     def point_derivatives(self, compiled=True):
         """Per-point Jacobian dr/dz and Hessian d2(mu' r)/dz2 of the implicit residual r,

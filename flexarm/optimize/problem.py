@@ -638,9 +638,8 @@ class PTPProblem:
         models must rest)."""
         n = m.nq
         e = Sx * (X[:, -1] - np.concatenate([qT, np.zeros(n)]))
-        modes = _rest_at_end(ledger, m, e, band=rest == "band")
+        modes, labels = _rest_at_end(ledger, m, e, band=rest == "band")
         if modes is not None:
-            labels = _mode_labels(m)
             if len(self.models) > 1:
                 labels = [f"{m.name}: {label}" for label in labels]
             away.append((modes * (DYNAMIC_RANGE / REST_BAND), labels))
@@ -921,14 +920,6 @@ class Rung:
     rest: str = "band"
 
 
-def _mode_labels(m):
-    """The names of a model's modal states: its modes, then their rates (as
-    :func:`_rest_at_end` orders them)."""
-    labels = _state_labels(m)
-    n, nj = m.nq, m.ntau
-    return [labels[i] for i in range(2 * n) if not (i < nj or n <= i < n + nj)]
-
-
 #: The guess of the ladder's first rung: :func:`quasi_static_path` (the septic with the
 #: modes' quasi-static deflection, its rates and accelerations, and the inputs its inverse
 #: dynamics ask).
@@ -989,7 +980,7 @@ def _rest_at_end(ledger, m, e, band=True):
     """Rest at T at the static equilibrium, ``e`` the scaled end state less it (2n): the
     joints and their rates exactly; each mode and its rate within :data:`REST_BAND` of its
     scale (with ``band`` False only the joints: the caller prices the modes' rest). Returns
-    the modes' rows of ``e`` (None without modes). As equalities the modes' rows are
+    the modes' rows of ``e`` and their labels (None and [] without modes). As equalities the modes' rows are
     (nearly) dependent on the equations of the last interval whenever a mode is (nearly)
     uncontrollable from the inputs: an out-of-plane mode a planar move never excites
     stays at its rest by its own equation, and a mode stiffer
@@ -1003,13 +994,13 @@ def _rest_at_end(ledger, m, e, band=True):
     ledger.add(f"rest at T of {m.name}'s joints", e[joints] == 0, [1.0],
                [labels[i] for i in joints])
     if not modes:
-        return None
+        return None, []
+    names = [labels[i] for i in modes]
     if band:
         width = REST_BAND / DYNAMIC_RANGE  # e is in units of the scales
         ledger.add(f"rest at T of {m.name}'s modes",
-                   ledger.opti.bounded(-width, e[modes], width), [1.0],
-                   [labels[i] for i in modes])
-    return e[modes]
+                   ledger.opti.bounded(-width, e[modes], width), [1.0], names)
+    return e[modes], names
 
 
 def _state_labels(m):

@@ -7,8 +7,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["MUMPS_PIVTOL", "MUMPS_PIVOT_ORDER", "WARM_START_OPTIONS", "FIRST_MAX_ITER", "RELAXED_OPTIONS", "REASONS",
-           "Solved", "Attempt", "ConstraintBlock", "Ledger", "explain", "ipopt_options",
+__all__ = ["MUMPS_PIVTOL", "MUMPS_PIVOT_ORDER", "WARM_START_OPTIONS", "FIRST_MAX_ITER",
+           "RELAXED_OPTIONS", "REASONS", "Solved", "Attempt", "ConstraintBlock", "Ledger", "explain", "ipopt_options",
            "most_violated", "describe", "reason", "run_ipopt"]
 
 #: MUMPS's pivot tolerance in the KKT factorisations of closed-loop designs (IPOPT's default
